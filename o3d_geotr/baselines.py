@@ -1,0 +1,47 @@
+"""Open3D's classical global registration back-ends, with the tutorial's settings.
+
+These are the baselines GeoTransformer is compared against (benchmarks, examples, the
+multiway pipeline's `fpfh-ransac` and `fgr` back-ends). Each takes legacy point clouds
+and returns an `open3d.pipelines.registration.RegistrationResult` (source -> target).
+"""
+from __future__ import annotations
+
+import open3d as o3d
+
+reg = o3d.pipelines.registration
+
+
+def preprocess_fpfh(pcd: o3d.geometry.PointCloud, voxel_size: float):
+    """Voxel-downsample, estimate normals and compute FPFH (tutorial radii 2x / 5x voxel)."""
+    down = pcd.voxel_down_sample(voxel_size)
+    down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel_size, max_nn=30))
+    fpfh = reg.compute_fpfh_feature(
+        down, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel_size, max_nn=100))
+    return down, fpfh
+
+
+def registration_fpfh_ransac(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
+                             voxel_size: float = 0.05, max_iteration: int = 100000,
+                             confidence: float = 0.999, seed: int = 0) -> reg.RegistrationResult:
+    """FPFH + RANSAC global registration exactly as Open3D's tutorial sets it up."""
+    o3d.utility.random.seed(seed)
+    src_down, src_fpfh = preprocess_fpfh(source, voxel_size)
+    tgt_down, tgt_fpfh = preprocess_fpfh(target, voxel_size)
+    distance = 1.5 * voxel_size
+    return reg.registration_ransac_based_on_feature_matching(
+        src_down, tgt_down, src_fpfh, tgt_fpfh, True, distance,
+        reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9),
+         reg.CorrespondenceCheckerBasedOnDistance(distance)],
+        reg.RANSACConvergenceCriteria(max_iteration, confidence))
+
+
+def registration_fgr(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
+                     voxel_size: float = 0.05, seed: int = 0) -> reg.RegistrationResult:
+    """Fast Global Registration on FPFH features (tutorial: max distance 0.5 x voxel)."""
+    o3d.utility.random.seed(seed)
+    src_down, src_fpfh = preprocess_fpfh(source, voxel_size)
+    tgt_down, tgt_fpfh = preprocess_fpfh(target, voxel_size)
+    option = reg.FastGlobalRegistrationOption(maximum_correspondence_distance=0.5 * voxel_size)
+    return reg.registration_fgr_based_on_feature_matching(
+        src_down, tgt_down, src_fpfh, tgt_fpfh, option)
