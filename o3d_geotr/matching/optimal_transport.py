@@ -1,0 +1,81 @@
+"""Sinkhorn optimal transport with a learnable dustbin (reference `LearnableLogOptimalTransport`).
+
+`log_sinkhorn` is the reference's log-domain iteration; `scaling_sinkhorn` runs the same
+iteration in the equivalent scaling form a = mu / (K b), b = nu / (K^T a) with K = exp(Z - max)
+in float64: two batched mat-vec products per iteration instead of two log-sum-exps over the
+whole tensor. It falls back to the log domain where K underflows. Tests check they agree.
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+INF = 1e12
+
+
+def log_sinkhorn(scores: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor,
+                 num_iterations: int) -> torch.Tensor:
+    u, v = torch.zeros_like(log_mu), torch.zeros_like(log_nu)
+    for _ in range(num_iterations):
+        u = log_mu - torch.logsumexp(scores + v.unsqueeze(1), dim=2)
+        v = log_nu - torch.logsumexp(scores + u.unsqueeze(2), dim=1)
+    return scores + u.unsqueeze(2) + v.unsqueeze(1)
+
+
+def scaling_sinkhorn(scores: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor,
+                     num_iterations: int) -> torch.Tensor:
+    z = scores.double()
+    valid = z > -INF / 2
+    shift = torch.where(valid, z, torch.full_like(z, -torch.inf)).amax(dim=(1, 2), keepdim=True)
+    kernel = torch.where(valid, torch.exp(z - shift), torch.zeros_like(z))
+    mu, nu = torch.exp(log_mu.double()), torch.exp(log_nu.double())
+    b = torch.ones_like(nu)
+    for _ in range(num_iterations):
+        a = torch.where(mu > 0, mu / torch.bmm(kernel, b.unsqueeze(2)).squeeze(2), 0.0)
+        b = torch.where(nu > 0, nu / torch.bmm(kernel.transpose(1, 2), a.unsqueeze(2)).squeeze(2), 0.0)
+    log_a, log_b = torch.log(a), torch.log(b)
+    good = ((torch.isfinite(log_a) | (mu == 0)).all(dim=1)
+            & (torch.isfinite(log_b) | (nu == 0)).all(dim=1))
+    out = z - shift + log_a.unsqueeze(2) + log_b.unsqueeze(1)
+    out = torch.where(valid, out, torch.full_like(out, -INF)).to(scores.dtype)
+    if not bool(good.all()):
+        bad = ~good
+        out[bad] = log_sinkhorn(scores[bad], log_mu[bad], log_nu[bad], num_iterations)
+    return out
+
+
+class LearnableLogOptimalTransport(nn.Module):
+    """Entropic OT between two patches, with a dustbin row/column scored by `alpha`."""
+
+    def __init__(self, num_iterations: int, fast: bool = True):
+        super().__init__()
+        self.num_iterations = num_iterations
+        self.fast = fast
+        self.alpha = nn.Parameter(torch.tensor(1.0))
+
+    def forward(self, scores: torch.Tensor, row_masks: torch.Tensor, col_masks: torch.Tensor
+                ) -> torch.Tensor:
+        """scores (B, R, C), masks (B, R)/(B, C) of valid entries -> (B, R+1, C+1) log-assignment."""
+        batch, num_row, num_col = scores.shape
+        pad_rows = torch.zeros(batch, num_row + 1, dtype=torch.bool, device=scores.device)
+        pad_rows[:, :num_row] = ~row_masks
+        pad_cols = torch.zeros(batch, num_col + 1, dtype=torch.bool, device=scores.device)
+        pad_cols[:, :num_col] = ~col_masks
+        masked = pad_rows.unsqueeze(2) | pad_cols.unsqueeze(1)
+        padded = torch.cat([torch.cat([scores, self.alpha.expand(batch, num_row, 1)], dim=-1),
+                            self.alpha.expand(batch, 1, num_col + 1)], dim=1)
+        padded = padded.masked_fill(masked, -INF)
+
+        valid_rows, valid_cols = row_masks.float().sum(1), col_masks.float().sum(1)
+        norm = -torch.log(valid_rows + valid_cols)
+        log_mu = norm.unsqueeze(1).repeat(1, num_row + 1)
+        log_mu[:, num_row] = torch.log(valid_cols) + norm
+        log_mu[pad_rows] = -INF
+        log_nu = norm.unsqueeze(1).repeat(1, num_col + 1)
+        log_nu[:, num_col] = torch.log(valid_rows) + norm
+        log_nu[pad_cols] = -INF
+
+        use_scaling = self.fast and not torch.is_grad_enabled()
+        sinkhorn = scaling_sinkhorn if use_scaling else log_sinkhorn
+        out = sinkhorn(padded, log_mu, log_nu, self.num_iterations)
+        return out - norm.view(-1, 1, 1)

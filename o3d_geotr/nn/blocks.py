@@ -1,0 +1,90 @@
+"""KPConv-FPN building blocks, with the reference's module names (so state_dict keys match)."""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from .kpconv import KPConv, gather_rows
+
+
+class GroupNorm(nn.Module):
+    """GroupNorm over the channels of an (N, C) feature matrix."""
+
+    def __init__(self, num_groups: int, num_channels: int):
+        super().__init__()
+        self.norm = nn.GroupNorm(num_groups, num_channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.norm(x.transpose(0, 1).unsqueeze(0)).squeeze(0).transpose(0, 1)
+
+
+class UnaryBlock(nn.Module):
+    """Linear -> GroupNorm (-> LeakyReLU(0.1))."""
+
+    def __init__(self, in_channels: int, out_channels: int, group_norm: int, has_relu: bool = True):
+        super().__init__()
+        self.mlp = nn.Linear(in_channels, out_channels)
+        self.norm = GroupNorm(group_norm, out_channels)
+        self.has_relu = has_relu
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.norm(self.mlp(x))
+        return nn.functional.leaky_relu(x, 0.1) if self.has_relu else x
+
+
+class LastUnaryBlock(nn.Module):
+    """The decoder's final plain linear layer."""
+
+    def __init__(self, in_channels: int, out_channels: int):
+        super().__init__()
+        self.mlp = nn.Linear(in_channels, out_channels)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.mlp(x)
+
+
+class ConvBlock(nn.Module):
+    """KPConv -> GroupNorm -> LeakyReLU(0.1)."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, radius: float,
+                 sigma: float, group_norm: int):
+        super().__init__()
+        self.KPConv = KPConv(in_channels, out_channels, kernel_size, radius, sigma)
+        self.norm = GroupNorm(group_norm, out_channels)
+
+    def forward(self, s_feats, q_points, s_points, neighbor_indices) -> torch.Tensor:
+        x = self.KPConv(s_feats, q_points, s_points, neighbor_indices)
+        return nn.functional.leaky_relu(self.norm(x), 0.1)
+
+
+def maxpool(feats: torch.Tensor, neighbor_indices: torch.Tensor) -> torch.Tensor:
+    """Max over each row's neighbours (pads count as zero features, as in the reference)."""
+    return gather_rows(feats, neighbor_indices).max(dim=1)[0]
+
+
+def nearest_upsample(feats: torch.Tensor, upsample_indices: torch.Tensor) -> torch.Tensor:
+    """Copy each fine point the features of its nearest coarse point."""
+    return gather_rows(feats, upsample_indices[:, 0])
+
+
+class ResidualBlock(nn.Module):
+    """KPConv bottleneck (C -> C/4 -> KPConv -> C) with a (max-pooled when strided) shortcut."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, radius: float,
+                 sigma: float, group_norm: int, strided: bool = False):
+        super().__init__()
+        mid = out_channels // 4
+        self.strided = strided
+        self.unary1 = UnaryBlock(in_channels, mid, group_norm) if in_channels != mid else nn.Identity()
+        self.KPConv = KPConv(mid, mid, kernel_size, radius, sigma)
+        self.norm_conv = GroupNorm(group_norm, mid)
+        self.unary2 = UnaryBlock(mid, out_channels, group_norm, has_relu=False)
+        self.unary_shortcut = (UnaryBlock(in_channels, out_channels, group_norm, has_relu=False)
+                               if in_channels != out_channels else nn.Identity())
+
+    def forward(self, s_feats, q_points, s_points, neighbor_indices) -> torch.Tensor:
+        x = self.unary1(s_feats)
+        x = self.KPConv(x, q_points, s_points, neighbor_indices)
+        x = self.unary2(nn.functional.leaky_relu(self.norm_conv(x), 0.1))
+        shortcut = maxpool(s_feats, neighbor_indices) if self.strided else s_feats
+        return nn.functional.leaky_relu(x + self.unary_shortcut(shortcut), 0.1)

@@ -1,0 +1,132 @@
+"""Geometric structure embedding (paper eq. 3-5): pair distances + triplet angles.
+
+Two evaluations of the same function:
+- `GeometricStructureEmbedding.forward` is the straightforward path of the paper/reference:
+  a sinusoid per (i, j) and per (i, j, x), each projected through d_t x d_t matrices.
+- `GeometricStructureEmbedding.tabulated` evaluates the projected sinusoids from dense
+  tables with linear interpolation. Each projected sinusoid is a fixed smooth function of a
+  scalar, so a table with step h has error <= h^2/8 * max|f''| (about 1e-8 relative at the
+  default step): the same embedding for a small fraction of the flops. Tests check both
+  paths agree within 1e-5.
+"""
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+# Table step in sinusoid-argument units (distance / sigma_d, angle / sigma_a).
+TABLE_STEP = 1.0 / 1024
+# Rows (i) of the N x N embedding built at once by the tabulated path.
+EMBEDDING_CHUNK_ROWS = 64
+
+
+class SinusoidalPositionalEmbedding(nn.Module):
+    """Interleaved [sin, cos] of x * div_term, as the reference (buffer name `div_term`)."""
+
+    def __init__(self, d_model: int):
+        super().__init__()
+        if d_model % 2:
+            raise ValueError(f"sinusoidal embedding needs an even dimension, got {d_model}")
+        self.d_model = d_model
+        div_term = torch.exp(torch.arange(0, d_model, 2).float() * (-math.log(10000.0) / d_model))
+        self.register_buffer("div_term", div_term)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        omegas = x.reshape(-1, 1, 1) * self.div_term.view(1, -1, 1)
+        emb = torch.cat([torch.sin(omegas), torch.cos(omegas)], dim=2)
+        return emb.reshape(*x.shape, self.d_model)
+
+
+def pairwise_sq_distances(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """|x_i - y_j|^2 by the reference's expansion x2 - 2xy + y2, clamped at 0."""
+    xy = torch.matmul(x, y.transpose(-1, -2))
+    x2 = torch.sum(x ** 2, dim=-1).unsqueeze(-1)
+    y2 = torch.sum(y ** 2, dim=-1).unsqueeze(-2)
+    return (x2 - 2 * xy + y2).clamp(min=0.0)
+
+
+def triplet_angles(points: torch.Tensor, anchors: slice, knn_indices: torch.Tensor) -> torch.Tensor:
+    """Angles (rad) between p_x - p_i (x among the k nearest of i) and p_j - p_i, for rows i
+    in `anchors`: shape (rows, N, k)."""
+    centre = points[anchors].unsqueeze(1)                                   # (r, 1, 3)
+    ref_vectors = (points[knn_indices[anchors]] - centre).unsqueeze(1)      # (r, 1, k, 3)
+    anc_vectors = (points.unsqueeze(0) - centre).unsqueeze(2)               # (r, N, 1, 3)
+    ref_vectors, anc_vectors = torch.broadcast_tensors(ref_vectors, anc_vectors)
+    sin_values = torch.linalg.norm(torch.cross(ref_vectors, anc_vectors, dim=-1), dim=-1)
+    cos_values = torch.sum(ref_vectors * anc_vectors, dim=-1)
+    return torch.atan2(sin_values, cos_values)
+
+
+class ProjectedSinusoidTable:
+    """f(x) = proj(sinusoid(x)) sampled at x = 0, h, 2h, ...; evaluated by linear interpolation."""
+
+    def __init__(self, sinusoid: SinusoidalPositionalEmbedding, proj: nn.Linear, x_max: float,
+                 step: float = TABLE_STEP):
+        self.step = step
+        count = int(math.ceil(max(x_max, 0.0) / step)) + 2
+        grid = torch.arange(count, dtype=torch.float64, device=proj.weight.device) * step
+        # Sinusoid and projection in float64 so the table itself adds no rounding.
+        omegas = grid.unsqueeze(1) * sinusoid.div_term.double().unsqueeze(0)
+        emb = torch.stack([torch.sin(omegas), torch.cos(omegas)], dim=2).reshape(count, -1)
+        self.values = (emb @ proj.weight.double().T + proj.bias.double()).to(proj.weight.dtype)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        position = x / self.step
+        index = position.floor().clamp(0, len(self.values) - 2)
+        frac = (position - index).unsqueeze(-1)
+        index = index.long()
+        low, high = self.values[index], self.values[index + 1]
+        return torch.lerp(low, high, frac.to(low.dtype))
+
+
+class GeometricStructureEmbedding(nn.Module):
+    """r_ij = proj_d(sin(rho_ij / sigma_d)) + max_x proj_a(sin(alpha^x_ij / sigma_a))."""
+
+    def __init__(self, hidden_dim: int, sigma_d: float, sigma_a: float, angle_k: int,
+                 reduction_a: str = "max"):
+        super().__init__()
+        if reduction_a not in ("max", "mean"):
+            raise ValueError(f"reduction_a must be 'max' or 'mean', got {reduction_a!r}")
+        self.sigma_d, self.sigma_a, self.angle_k = sigma_d, sigma_a, angle_k
+        self.factor_a = 180.0 / (sigma_a * math.pi)
+        self.reduction_a = reduction_a
+        self.embedding = SinusoidalPositionalEmbedding(hidden_dim)
+        self.proj_d = nn.Linear(hidden_dim, hidden_dim)
+        self.proj_a = nn.Linear(hidden_dim, hidden_dim)
+
+    def _indices(self, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, N) distances and (N, k) nearest neighbours (self excluded) of an (N, 3) cloud."""
+        dist = torch.sqrt(pairwise_sq_distances(points, points))
+        k = min(self.angle_k, len(points) - 1)
+        knn = dist.topk(k=k + 1, dim=1, largest=False)[1][:, 1:]
+        return dist, knn
+
+    def _reduce(self, angle_emb: torch.Tensor) -> torch.Tensor:
+        return angle_emb.max(dim=-2)[0] if self.reduction_a == "max" else angle_emb.mean(dim=-2)
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        """Straightforward (N, N, d_t) embedding of an (N, 3) cloud, as written in the paper."""
+        dist, knn = self._indices(points)
+        d_emb = self.proj_d(self.embedding(dist / self.sigma_d))
+        angles = triplet_angles(points, slice(None), knn)
+        a_emb = self._reduce(self.proj_a(self.embedding(angles * self.factor_a)))
+        return d_emb + a_emb
+
+    def tabulated(self, points: torch.Tensor):
+        """The same embedding, row-chunk by row-chunk from interpolation tables.
+
+        Returns (distances, knn, make_rows) where make_rows(rows: slice) gives the
+        (rows, N, d_t) block; callers keep or recompute blocks as memory allows.
+        """
+        dist, knn = self._indices(points)
+        d_table = ProjectedSinusoidTable(self.embedding, self.proj_d,
+                                         float(dist.max()) / self.sigma_d if dist.numel() else 0.0)
+        a_table = ProjectedSinusoidTable(self.embedding, self.proj_a, 180.0 / self.sigma_a)
+
+        def make_rows(rows: slice) -> torch.Tensor:
+            angles = triplet_angles(points, rows, knn)
+            return d_table(dist[rows] / self.sigma_d) + self._reduce(a_table(angles * self.factor_a))
+
+        return dist, knn, make_rows

@@ -1,0 +1,57 @@
+"""Rigid kernel point convolution (KPConv) with the reference's linear influence and its
+feature-dependent normalisation (divide by the number of neighbours with positive feature sum).
+"""
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+# Rows of the query table processed at once: bounds the (rows, H, K) influence tensor.
+KPCONV_CHUNK_ROWS = 4096
+
+
+def gather_rows(feats: torch.Tensor, indices: torch.Tensor) -> torch.Tensor:
+    """`feats[indices]` where index len(feats) (the pad) gives a zero row."""
+    padded = torch.cat([feats, feats.new_zeros((1,) + feats.shape[1:])], dim=0)
+    return padded[indices]
+
+
+def kernel_influences(q_points: torch.Tensor, s_points: torch.Tensor, neighbor_indices: torch.Tensor,
+                      kernel_points: torch.Tensor, sigma: float) -> torch.Tensor:
+    """(M, K, H) linear influence of each neighbour on each kernel point (pads get 0)."""
+    padded = torch.cat([s_points, s_points.new_full((1, 3), 1e6)], dim=0)
+    offsets = padded[neighbor_indices] - q_points.unsqueeze(1)           # (M, H, 3)
+    differences = offsets.unsqueeze(2) - kernel_points                    # (M, H, K, 3)
+    distances = torch.sqrt(torch.sum(differences ** 2, dim=3))           # (M, H, K)
+    return torch.clamp(1.0 - distances / sigma, min=0.0).transpose(1, 2)
+
+
+class KPConv(nn.Module):
+    """KPConv layer; parameter names match the reference (`weights`, `bias`, `kernel_points`)."""
+
+    def __init__(self, in_channels: int, out_channels: int, kernel_size: int, radius: float,
+                 sigma: float, bias: bool = True):
+        super().__init__()
+        self.in_channels, self.out_channels = in_channels, out_channels
+        self.kernel_size, self.radius, self.sigma = kernel_size, radius, sigma
+        self.weights = nn.Parameter(torch.empty(kernel_size, in_channels, out_channels))
+        self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
+        self.register_buffer("kernel_points", torch.zeros(kernel_size, 3))
+        nn.init.kaiming_uniform_(self.weights, a=5 ** 0.5)
+
+    def forward(self, s_feats: torch.Tensor, q_points: torch.Tensor, s_points: torch.Tensor,
+                neighbor_indices: torch.Tensor) -> torch.Tensor:
+        flat_weights = self.weights.reshape(-1, self.out_channels)             # (K*C, O)
+        positive = gather_rows((s_feats.sum(dim=1) > 0).to(s_feats.dtype).unsqueeze(1),
+                               neighbor_indices).sum(dim=(1, 2))               # (M,)
+        outputs = []
+        for start in range(0, len(q_points), KPCONV_CHUNK_ROWS):
+            rows = slice(start, start + KPCONV_CHUNK_ROWS)
+            indices = neighbor_indices[rows]
+            influences = kernel_influences(q_points[rows], s_points, indices,
+                                           self.kernel_points, self.sigma)    # (m, K, H)
+            weighted = torch.bmm(influences, gather_rows(s_feats, indices))  # (m, K, C)
+            outputs.append(weighted.reshape(len(indices), -1) @ flat_weights)
+        output = torch.cat(outputs, dim=0) if outputs else s_feats.new_zeros(0, self.out_channels)
+        output = output / torch.clamp(positive, min=1.0).unsqueeze(1)
+        return output + self.bias if self.bias is not None else output

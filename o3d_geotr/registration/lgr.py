@@ -1,0 +1,103 @@
+"""Local-to-global registration (paper sec. 3.4): one transform hypothesis per superpoint
+correspondence from its patch's point correspondences, the hypothesis with most global inliers
+wins, then N_r rounds of inlier-weighted SVD refinement (reference `LocalGlobalRegistration`)."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from .procrustes import apply_transform, weighted_procrustes
+
+
+@dataclass
+class LGRConfig:
+    k: int = 3
+    acceptance_radius: float = 0.1
+    mutual: bool = True
+    confidence_threshold: float = 0.05
+    use_dustbin: bool = False
+    use_global_score: bool = False
+    correspondence_threshold: int = 3
+    correspondence_limit: int | None = None
+    num_refinement_steps: int = 5
+
+
+def correspondence_matrix(score_mat: torch.Tensor, ref_masks: torch.Tensor, src_masks: torch.Tensor,
+                          cfg: LGRConfig) -> torch.Tensor:
+    """(B, R, C) boolean matrix of (mutual) top-k point matches above the confidence threshold."""
+    batch, rows, cols = score_mat.shape
+    ref_scores, ref_idx = score_mat.topk(k=min(cfg.k, cols), dim=2)
+    ref_mat = torch.zeros_like(score_mat).scatter_(2, ref_idx, ref_scores) > cfg.confidence_threshold
+    src_scores, src_idx = score_mat.topk(k=min(cfg.k, rows), dim=1)
+    src_mat = torch.zeros_like(score_mat).scatter_(1, src_idx, src_scores) > cfg.confidence_threshold
+    corr = (ref_mat & src_mat) if cfg.mutual else (ref_mat | src_mat)
+    return corr & (ref_masks.unsqueeze(2) & src_masks.unsqueeze(1))
+
+
+def inlier_scores(ref_points, src_points, scores, transform, radius: float) -> torch.Tensor:
+    residuals = torch.linalg.norm(ref_points - apply_transform(src_points, transform), dim=-1)
+    return scores * (residuals < radius).to(scores.dtype)
+
+
+def local_hypotheses(ref_points, src_points, scores, patch_of, num_patches: int, threshold: int
+                     ) -> torch.Tensor:
+    """One weighted-SVD transform per patch with >= `threshold` correspondences, in patch order.
+
+    Correspondences arrive grouped by patch (row-major nonzero), as the reference relies on.
+    """
+    counts = torch.bincount(patch_of, minlength=num_patches)
+    kept = torch.nonzero(counts >= threshold, as_tuple=True)[0]
+    if len(kept) == 0:
+        return ref_points.new_zeros(0, 4, 4)
+    slot = torch.full((num_patches,), -1, dtype=torch.long, device=patch_of.device)
+    slot[kept] = torch.arange(len(kept), device=patch_of.device)
+    starts = torch.cumsum(counts, 0) - counts
+    position = torch.arange(len(patch_of), device=patch_of.device) - starts[patch_of]
+    use = slot[patch_of] >= 0
+    width = int(counts[kept].max())
+    batch_ref = ref_points.new_zeros(len(kept), width, 3)
+    batch_src = src_points.new_zeros(len(kept), width, 3)
+    batch_scores = scores.new_zeros(len(kept), width)
+    target = (slot[patch_of][use], position[use])
+    batch_ref[target], batch_src[target], batch_scores[target] = ref_points[use], src_points[use], scores[use]
+    return weighted_procrustes(batch_src, batch_ref, batch_scores)
+
+
+def local_to_global_registration(ref_knn_points: torch.Tensor, src_knn_points: torch.Tensor,
+                                 ref_knn_masks: torch.Tensor, src_knn_masks: torch.Tensor,
+                                 matching_scores: torch.Tensor, node_scores: torch.Tensor,
+                                 cfg: LGRConfig):
+    """Patch points (B, K, 3), masks (B, K), log-assignment (B, K, K) (dustbin removed unless
+    cfg.use_dustbin) -> (ref_corr_points, src_corr_points, corr_scores, transform 4x4)."""
+    score_mat = torch.exp(matching_scores)
+    corr_mat = correspondence_matrix(score_mat, ref_knn_masks, src_knn_masks, cfg)
+    if cfg.use_global_score:
+        score_mat = score_mat * node_scores.view(-1, 1, 1)
+    score_mat = score_mat * corr_mat.to(score_mat.dtype)
+    patch, ref_i, src_i = torch.nonzero(corr_mat, as_tuple=True)
+    ref_corr, src_corr = ref_knn_points[patch, ref_i], src_knn_points[patch, src_i]
+    corr_scores = score_mat[patch, ref_i, src_i]
+    if len(corr_scores) == 0:
+        return ref_corr, src_corr, corr_scores, torch.eye(4, dtype=ref_corr.dtype, device=ref_corr.device)
+
+    ver_ref, ver_src, ver_scores = ref_corr, src_corr, corr_scores
+    if cfg.correspondence_limit is not None and len(corr_scores) > cfg.correspondence_limit:
+        ver_scores, sel = corr_scores.topk(k=cfg.correspondence_limit, largest=True)
+        ver_ref, ver_src = ref_corr[sel], src_corr[sel]
+
+    hypotheses = local_hypotheses(ref_corr, src_corr, corr_scores, patch, len(corr_mat),
+                                  cfg.correspondence_threshold)
+    if len(hypotheses) > 0:
+        aligned = apply_transform(ver_src.unsqueeze(0), hypotheses)
+        inliers = torch.linalg.norm(ver_ref.unsqueeze(0) - aligned, dim=2) < cfg.acceptance_radius
+        best = inliers.sum(dim=1).argmax()
+        cur_scores = ver_scores * inliers[best].to(ver_scores.dtype)
+    else:  # degenerate: start from all correspondences
+        transform = weighted_procrustes(ver_src, ver_ref, ver_scores)
+        cur_scores = inlier_scores(ver_ref, ver_src, ver_scores, transform, cfg.acceptance_radius)
+    transform = weighted_procrustes(ver_src, ver_ref, cur_scores)
+    for _ in range(cfg.num_refinement_steps - 1):
+        cur_scores = inlier_scores(ver_ref, ver_src, ver_scores, transform, cfg.acceptance_radius)
+        transform = weighted_procrustes(ver_src, ver_ref, cur_scores)
+    return ref_corr, src_corr, corr_scores, transform
