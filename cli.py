@@ -3,11 +3,17 @@ from __future__ import annotations
 
 import click
 
+from pipelines.evaluation.cli import evaluate
+from pipelines.reconstruction.cli import reconstruct_command
+
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 def main() -> None:
     """GeoTransformer point cloud registration for Open3D users."""
 
+
+main.add_command(reconstruct_command)
+main.add_command(evaluate)
 
 if __name__ == "__main__":
     main()

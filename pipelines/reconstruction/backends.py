@@ -1,0 +1,63 @@
+"""Global registration back-ends for loop closures: `geotransformer`, `fpfh-ransac`, `fgr`.
+
+The classical back-ends are `o3d_geotr.baselines` (Open3D tutorial settings, seeded); the
+learned one is `o3d_geotr.registration_geotransformer`. All return an Open3D
+`RegistrationResult` mapping source into target.
+"""
+from __future__ import annotations
+
+import functools
+from typing import Any, Mapping
+
+import open3d as o3d
+
+from o3d_geotr import baselines
+
+RegistrationResult = o3d.pipelines.registration.RegistrationResult
+
+
+def backend_settings(backend: str, config: Mapping[str, Any]) -> dict[str, Any]:
+    """The settings that determine a back-end's answer (part of the pair-cache key)."""
+    if backend == "fpfh-ransac":
+        return {"voxel_size": config["voxel_size"], "seed": config["seed"],
+                "max_iteration": config["ransac_max_iteration"],
+                "confidence": config["ransac_confidence"]}
+    if backend == "fgr":
+        return {"voxel_size": config["voxel_size"], "seed": config["seed"]}
+    return {"weights": config["geotransformer_weights"], "seed": config["seed"]}
+
+
+@functools.lru_cache(maxsize=2)
+def geotransformer_model(weights: str) -> Any:
+    """Load GeoTransformer weights once per process ("" -> the package's default model)."""
+    import o3d_geotr
+    if not hasattr(o3d_geotr, "registration_geotransformer"):
+        raise ValueError("the geotransformer back-end is not available in this installation of "
+                         "o3d_geotr; use --backend fpfh-ransac or --backend fgr")
+    if not weights:
+        return None
+    return o3d_geotr.load_model(weights, config="3dmatch", device="cpu")
+
+
+def check_backend(backend: str, config: Mapping[str, Any]) -> None:
+    """Fail early (before hours of fragment making) if the back-end cannot run."""
+    if backend == "geotransformer":
+        geotransformer_model(config["geotransformer_weights"])
+
+
+def register_global(backend: str, source: o3d.geometry.PointCloud,
+                    target: o3d.geometry.PointCloud,
+                    config: Mapping[str, Any]) -> RegistrationResult:
+    """Register `source` onto `target` without an initial guess using `backend`."""
+    if backend == "fpfh-ransac":
+        return baselines.registration_fpfh_ransac(
+            source, target, voxel_size=config["voxel_size"],
+            max_iteration=config["ransac_max_iteration"],
+            confidence=config["ransac_confidence"], seed=config["seed"])
+    if backend == "fgr":
+        return baselines.registration_fgr(source, target, voxel_size=config["voxel_size"],
+                                          seed=config["seed"])
+    import o3d_geotr
+    model = geotransformer_model(config["geotransformer_weights"])
+    o3d.utility.random.seed(config["seed"])
+    return o3d_geotr.registration_geotransformer(source, target, model=model)

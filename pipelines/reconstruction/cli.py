@@ -1,0 +1,59 @@
+"""`o3d-geotr reconstruct`: the multiway reconstruction pipeline from the command line."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from .config import BACKEND_ALIASES, BACKENDS, load_config, read_config_file
+from .demo import demo_sequence
+from .pipeline import REPORT, reconstruct
+
+
+class InputError(click.ClickException):
+    """Bad input or settings: a one-line `Error: ...` message and exit code 2."""
+
+    exit_code = 2
+
+
+@click.command("reconstruct")
+@click.argument("input", required=False, type=click.Path(path_type=Path))
+@click.option("--out", type=click.Path(path_type=Path), default=Path("reconstruction"),
+              show_default=True, help="Output folder (rerun to resume an interrupted run).")
+@click.option("--config", "config_path", type=click.Path(path_type=Path),
+              help="JSON with Open3D reconstruction-system keys.")
+@click.option("--backend", type=click.Choice(BACKENDS + tuple(BACKEND_ALIASES)),
+              help="Loop-closure registration back-end [config: global_registration; "
+                   "default geotransformer].")
+@click.option("--weights", help="GeoTransformer weights [config: geotransformer_weights].")
+@click.option("--voxel-size", type=float, help="Registration voxel, metres [voxel_size].")
+@click.option("--n-frames-per-fragment", type=int, help="[n_frames_per_fragment]")
+@click.option("--depth-scale", type=float, help="Depth units per metre [depth_scale].")
+@click.option("--depth-max", type=float, help="Metres [depth_max].")
+@click.option("--seed", type=int, help="[seed]")
+@click.option("--quiet", is_flag=True, help="No progress bars.")
+def reconstruct_command(input: Path | None, out: Path, config_path: Path | None,
+                        backend: str | None, weights: str | None, voxel_size: float | None,
+                        n_frames_per_fragment: int | None, depth_scale: float | None,
+                        depth_max: float | None, seed: int | None, quiet: bool) -> None:
+    """Reconstruct an RGB-D folder or a fragment folder (INPUT; default: the demo sequence)."""
+    overrides = {"global_registration": backend, "geotransformer_weights": weights,
+                 "voxel_size": voxel_size, "n_frames_per_fragment": n_frames_per_fragment,
+                 "depth_scale": depth_scale, "depth_max": depth_max, "seed": seed}
+    try:
+        raw = read_config_file(config_path) if config_path else {}
+        raw.update({k: v for k, v in overrides.items() if v is not None})
+        load_config(None, raw)
+        source = input if input is not None else demo_sequence()
+        report = reconstruct(source, out, raw, progress=not quiet)
+    except ValueError as error:
+        raise InputError(str(error)) from None
+    registration = report["stages"]["registration"]
+    seconds = sum(stage["seconds"] for stage in report["stages"].values())
+    click.echo(f"{report['input_kind']} input {source}: "
+               f"{registration['pairs']} pairs, {registration['odometry_edges']} odometry "
+               f"edges, loop closures {registration['loop_closures_kept']} kept / "
+               f"{registration['loop_closures_rejected']} rejected "
+               f"({registration['backend']}); {seconds:.1f} s of stage time")
+    click.echo(f"scene: {out / report['outputs']['mesh']}, {out / report['outputs']['glb']}, "
+               f"{out / report['outputs']['trajectory_log']}; report: {out / REPORT}")

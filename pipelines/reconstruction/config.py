@@ -1,0 +1,125 @@
+"""Reconstruction settings: Open3D reconstruction-system JSON keys, stated defaults, overrides.
+
+The keys follow `examples/python/reconstruction_system/default_config.py` of Open3D so that a
+config written for Open3D's system works here; keys this pipeline adds are marked (new).
+Open3D keys that do not apply here (output paths, SLAC, threading) are accepted and ignored;
+any other unknown key is an error (a typo would otherwise be silently ignored).
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any, Mapping
+
+BACKENDS = ("geotransformer", "fpfh-ransac", "fgr")
+# Open3D's own names for its global registration methods.
+BACKEND_ALIASES = {"ransac": "fpfh-ransac"}
+ICP_METHODS = ("color", "point_to_plane", "point_to_point")
+
+DEFAULT_CONFIG: dict[str, Any] = {
+    # RGB-D input
+    "path_intrinsic": "",             # "" -> <input>/camera_intrinsic.json, else PrimeSense default
+    "depth_scale": 1000.0,            # depth units per metre (1000: millimetre PNGs)
+    "depth_min": 0.3,                 # metres
+    "depth_max": 3.0,                 # metres; deeper pixels are ignored
+    "depth_diff_max": 0.07,           # odometry correspondence depth gap, metres
+    "frame_rate": 30.0,               # (new) Hz, for TUM timestamps (frame index / rate)
+    # Stage 1: fragments
+    "n_frames_per_fragment": 100,
+    "n_keyframes_per_n_frame": 5,     # keyframe loop closures inside a fragment
+    "tsdf_cubic_size": 3.0,           # TSDF voxel = tsdf_cubic_size / 512 (Open3D)
+    "sdf_trunc": 0.04,                # TSDF truncation distance, metres
+    "block_count": 2000,              # initial TSDF voxel-block capacity; grows as needed
+                                      # (Open3D's 40000 preallocates 3.3 GB on the CPU)
+    "preference_loop_closure_odometry": 0.1,
+    # Stage 2: fragment registration
+    "voxel_size": 0.05,               # registration / ICP voxel, metres
+    "global_registration": "geotransformer",
+    "geotransformer_weights": "",     # (new) "" -> the package's default model
+    "min_overlap_ratio": 0.3,         # (new name; Open3D's fixed 0.3) weak-edge rule, see README
+    "ransac_max_iteration": 100000,   # (new) FPFH+RANSAC budget (Open3D tutorial value)
+    "ransac_confidence": 0.999,       # (new)
+    # Stage 3: global optimisation and refinement
+    "preference_loop_closure_registration": 5.0,
+    "edge_prune_threshold": 0.25,     # (new name; Open3D's line-process prune default)
+    "icp_method": "color",            # falls back to point_to_plane for fragments without colour
+    # Determinism
+    "seed": 0,                        # (new)
+}
+
+
+# Open3D reconstruction-system keys with no meaning here: the out-folder layout is fixed and
+# SLAC / multiprocessing are not part of this pipeline.
+OPEN3D_UNUSED_KEYS = frozenset({
+    "name", "path_dataset", "depth_map_type", "python_multi_threading", "debug_mode",
+    "max_iterations", "distance_threshold", "fitness_threshold", "regularizer_weight", "method",
+    "device", "save_output_as"})
+OPEN3D_UNUSED_PREFIXES = ("template_", "folder_", "subfolder_")
+
+
+def unused_open3d_keys(config: Mapping[str, Any]) -> list[str]:
+    """The keys of `config` that Open3D's system knows and this pipeline ignores."""
+    return sorted(k for k in config
+                  if k in OPEN3D_UNUSED_KEYS or k.startswith(OPEN3D_UNUSED_PREFIXES))
+
+
+def _check_positive(config: Mapping[str, Any], keys: tuple[str, ...]) -> None:
+    for key in keys:
+        value = config[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
+            raise ValueError(f"config key {key!r} must be a positive number, got {value!r}")
+
+
+def validate_config(config: Mapping[str, Any]) -> dict[str, Any]:
+    """Return a normalised copy of `config` (aliases resolved) or raise ValueError naming the key."""
+    ignored = unused_open3d_keys(config)
+    unknown = sorted(set(config) - set(DEFAULT_CONFIG) - set(ignored))
+    if unknown:
+        raise ValueError(f"unknown config key(s) {unknown}; known keys: {sorted(DEFAULT_CONFIG)}")
+    merged = {**DEFAULT_CONFIG, **{k: v for k, v in config.items() if k not in ignored}}
+    backend = BACKEND_ALIASES.get(merged["global_registration"], merged["global_registration"])
+    if backend not in BACKENDS:
+        raise ValueError(f"global_registration {merged['global_registration']!r} is not one of "
+                         f"{list(BACKENDS)}")
+    merged["global_registration"] = backend
+    if merged["icp_method"] not in ICP_METHODS:
+        raise ValueError(f"icp_method {merged['icp_method']!r} is not one of {list(ICP_METHODS)}")
+    _check_positive(merged, ("depth_scale", "depth_max", "depth_diff_max", "frame_rate",
+                             "n_frames_per_fragment", "n_keyframes_per_n_frame",
+                             "tsdf_cubic_size", "sdf_trunc", "block_count", "voxel_size",
+                             "ransac_max_iteration",
+                             "preference_loop_closure_odometry",
+                             "preference_loop_closure_registration"))
+    for key in ("n_frames_per_fragment", "n_keyframes_per_n_frame", "block_count",
+                "ransac_max_iteration", "seed"):
+        if isinstance(merged[key], bool) or not isinstance(merged[key], int):
+            raise ValueError(f"config key {key!r} must be an integer, got {merged[key]!r}")
+    if not 0 <= merged["depth_min"] < merged["depth_max"]:
+        raise ValueError(f"depth_min {merged['depth_min']} must be >= 0 and below depth_max "
+                         f"{merged['depth_max']}")
+    for key in ("min_overlap_ratio", "edge_prune_threshold", "ransac_confidence"):
+        if not 0 <= merged[key] <= 1:
+            raise ValueError(f"config key {key!r} must lie in [0, 1], got {merged[key]!r}")
+    return merged
+
+
+def read_config_file(path: str | Path) -> dict[str, Any]:
+    """The settings object of a JSON config file (not yet validated)."""
+    path = Path(path)
+    try:
+        config = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"config file {path} does not exist") from None
+    except json.JSONDecodeError as error:
+        raise ValueError(f"config file {path} is not valid JSON: {error}") from None
+    if not isinstance(config, dict):
+        raise ValueError(f"config file {path} must hold a JSON object of settings")
+    return config
+
+
+def load_config(path: str | Path | None = None,
+                overrides: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """Defaults, then the JSON file at `path`, then `overrides` (CLI flags; None values skipped)."""
+    config = read_config_file(path) if path is not None else {}
+    config.update({k: v for k, v in (overrides or {}).items() if v is not None})
+    return validate_config(config)

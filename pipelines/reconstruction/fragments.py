@@ -1,0 +1,128 @@
+"""Stage 1: fragments from an RGB-D sequence.
+
+Per fragment of `n_frames_per_fragment` frames: RGB-D odometry between consecutive frames and
+between keyframes (every `n_keyframes_per_n_frame`-th frame, initialised from the odometry
+chain), a fragment pose graph optimised with line processes, and TSDF fusion of its frames
+(VoxelBlockGrid) into a coloured point cloud in the frame of its first camera.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import open3d as o3d
+
+from .geometry_files import read_pose_graph, write_point_cloud, write_pose_graph
+from .inputs import RGBDSequence, read_frame
+from .numerics import quantize_information, quantize_transform
+from .optimization import count_loop_closures, optimize_pose_graph
+from .tsdf import TSDFVolume
+
+reg = o3d.pipelines.registration
+odometry = o3d.pipelines.odometry
+
+FRAGMENT_POSE_GRAPH = "fragments/fragment_{:03d}.json"
+FRAGMENT_POSE_GRAPH_OPTIMIZED = "fragments/fragment_optimized_{:03d}.json"
+FRAGMENT_POINT_CLOUD = "fragments/fragment_{:03d}.ply"
+
+
+def fragment_frame_ranges(n_frames: int, n_frames_per_fragment: int) -> list[range]:
+    """Consecutive, non-overlapping frame ranges, the last one possibly shorter."""
+    return [range(start, min(start + n_frames_per_fragment, n_frames))
+            for start in range(0, n_frames, n_frames_per_fragment)]
+
+
+def read_rgbd_image(sequence: RGBDSequence, index: int,
+                    config: Mapping[str, Any]) -> o3d.geometry.RGBDImage:
+    """Frame `index` as an intensity RGBDImage for odometry (depth in metres, truncated)."""
+    color, depth = read_frame(sequence, index)
+    return o3d.geometry.RGBDImage.create_from_color_and_depth(
+        color, depth, depth_scale=sequence.depth_scale, depth_trunc=config["depth_max"],
+        convert_rgb_to_intensity=True)
+
+
+def rgbd_odometry(sequence: RGBDSequence, source: int, target: int, init: np.ndarray,
+                  config: Mapping[str, Any]) -> tuple[bool, np.ndarray, np.ndarray]:
+    """Hybrid (photometric + geometric) RGB-D odometry: (success, source->target, information)."""
+    option = odometry.OdometryOption(depth_diff_max=config["depth_diff_max"],
+                                     depth_min=config["depth_min"],
+                                     depth_max=config["depth_max"])
+    success, transformation, information = odometry.compute_rgbd_odometry(
+        read_rgbd_image(sequence, source, config), read_rgbd_image(sequence, target, config),
+        sequence.intrinsic, init, odometry.RGBDOdometryJacobianFromHybridTerm(), option)
+    return bool(success), quantize_transform(transformation), quantize_information(information)
+
+
+def make_fragment_pose_graph(sequence: RGBDSequence, frames: range,
+                             config: Mapping[str, Any]) -> tuple[reg.PoseGraph, dict[str, int]]:
+    """Odometry chain plus keyframe loop closures; nodes are camera-to-fragment poses."""
+    pose_graph = reg.PoseGraph()
+    pose_graph.nodes.append(reg.PoseGraphNode(np.identity(4)))
+    world_to_camera = np.identity(4)
+    failures = 0
+    for local, frame in enumerate(frames[:-1]):
+        success, transformation, information = rgbd_odometry(
+            sequence, frame, frame + 1, np.identity(4), config)
+        if not success:
+            failures += 1
+            transformation = np.identity(4)
+        world_to_camera = transformation @ world_to_camera
+        pose_graph.nodes.append(reg.PoseGraphNode(np.linalg.inv(world_to_camera)))
+        pose_graph.edges.append(reg.PoseGraphEdge(local, local + 1, transformation, information,
+                                                  uncertain=False))
+    step = config["n_keyframes_per_n_frame"]
+    keyframes = [local for local, frame in enumerate(frames) if frame % step == 0]
+    for i, source in enumerate(keyframes):
+        for target in keyframes[i + 1:]:
+            if target == source + 1:
+                continue
+            init = (np.linalg.inv(pose_graph.nodes[target].pose)
+                    @ pose_graph.nodes[source].pose)
+            success, transformation, information = rgbd_odometry(
+                sequence, frames[source], frames[target], init, config)
+            if success:
+                pose_graph.edges.append(reg.PoseGraphEdge(source, target, transformation,
+                                                          information, uncertain=True))
+    stats = {"frames": len(frames), "odometry_failures": failures,
+             "keyframe_loop_closures": count_loop_closures(pose_graph)}
+    return pose_graph, stats
+
+
+def integrate_frames(sequence: RGBDSequence, frames: range, poses: list[np.ndarray],
+                     config: Mapping[str, Any], volume: TSDFVolume,
+                     on_frame: Callable[[], None] = lambda: None) -> None:
+    """Fuse `frames` with camera-to-volume `poses` into `volume`."""
+    for frame, pose in zip(frames, poses):
+        color, depth = read_frame(sequence, frame)
+        volume.integrate(color, depth, pose)
+        on_frame()
+
+
+def make_fragment(sequence: RGBDSequence, fragment_id: int, frames: range,
+                  config: Mapping[str, Any], out: Path,
+                  on_frame: Callable[[], None] = lambda: None) -> dict[str, Any]:
+    """Write one fragment's raw and optimised pose graphs and its point cloud; return stats."""
+    pose_graph, stats = make_fragment_pose_graph(sequence, frames, config)
+    write_pose_graph(out / FRAGMENT_POSE_GRAPH.format(fragment_id), pose_graph)
+    optimized = optimize_pose_graph(pose_graph, config["depth_diff_max"],
+                                    config["preference_loop_closure_odometry"],
+                                    config["edge_prune_threshold"])
+    write_pose_graph(out / FRAGMENT_POSE_GRAPH_OPTIMIZED.format(fragment_id), optimized)
+    volume = TSDFVolume(config, sequence.intrinsic)
+    integrate_frames(sequence, frames, [node.pose for node in optimized.nodes], config, volume,
+                     on_frame)
+    cloud = volume.extract_point_cloud()
+    if cloud.is_empty():
+        raise ValueError(f"fragment {fragment_id} (frames {frames.start}-{frames.stop - 1}) "
+                         "fused to an empty point cloud: check depth_scale and depth_max")
+    write_point_cloud(out / FRAGMENT_POINT_CLOUD.format(fragment_id), cloud)
+    stats["points"] = len(cloud.points)
+    stats["keyframe_loop_closures_kept"] = count_loop_closures(optimized)
+    return stats
+
+
+def fragment_poses(out: Path, fragment_id: int) -> list[np.ndarray]:
+    """Camera-to-fragment poses of a fragment's frames from its optimised pose graph."""
+    pose_graph = read_pose_graph(out / FRAGMENT_POSE_GRAPH_OPTIMIZED.format(fragment_id))
+    return [np.asarray(node.pose) for node in pose_graph.nodes]

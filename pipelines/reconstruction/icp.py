@@ -1,0 +1,47 @@
+"""Multi-scale ICP (coloured where both clouds have colour) and its information matrix."""
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+
+from .numerics import quantize_information, quantize_transform
+
+reg = o3d.pipelines.registration
+LAMBDA_GEOMETRIC = 0.968  # Open3D reconstruction system's coloured-ICP weight
+
+
+def multiscale_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
+                   voxel_sizes: list[float], max_iterations: list[int], init: np.ndarray,
+                   method: str = "color") -> tuple[np.ndarray, np.ndarray]:
+    """Refine `init` (source -> target) coarse to fine; return (transformation, information).
+
+    At each scale both clouds are voxel-downsampled, normals estimated (radius 2 voxels) and
+    ICP run with a 1.4-voxel correspondence distance, as Open3D's reconstruction system; the
+    information matrix is that of the finest scale.
+    `method` "color" falls back to point-to-plane when a cloud has no colours.
+    """
+    if method == "color" and not (source.has_colors() and target.has_colors()):
+        method = "point_to_plane"
+    transformation = np.asarray(init, dtype=float)
+    for voxel, iterations in zip(voxel_sizes, max_iterations):
+        distance = 1.4 * voxel
+        src, tgt = source.voxel_down_sample(voxel), target.voxel_down_sample(voxel)
+        for cloud in (src, tgt):
+            cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel,
+                                                                         max_nn=30))
+        criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
+                                              max_iteration=iterations)
+        if method == "color":
+            result = reg.registration_colored_icp(
+                src, tgt, distance, transformation,
+                reg.TransformationEstimationForColoredICP(lambda_geometric=LAMBDA_GEOMETRIC),
+                criteria)
+        else:
+            estimation = (reg.TransformationEstimationPointToPlane() if method == "point_to_plane"
+                          else reg.TransformationEstimationPointToPoint())
+            result = reg.registration_icp(src, tgt, distance, transformation, estimation,
+                                          criteria)
+        transformation = result.transformation
+    information = reg.get_information_matrix_from_point_clouds(src, tgt, distance,
+                                                                transformation)
+    return quantize_transform(transformation), quantize_information(information)

@@ -1,0 +1,240 @@
+"""The multiway reconstruction pipeline: `reconstruct(input, out, config)` and its stages.
+
+1. fragments     (RGB-D input only) odometry, fragment pose graphs, TSDF fragments
+2. registration  odometry edges + loop closures by the back-end, weak edges rejected
+3. optimization  global LM optimisation with line processes
+4. refinement    multi-scale (coloured) ICP of every kept edge, second optimisation
+5. scene         all frames fused with the final poses; mesh, points, .glb, trajectories
+Each stage resumes from what an interrupted run finished (see `state.py`, `pair_cache.py`).
+"""
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import numpy as np
+import open3d as o3d
+from tqdm import tqdm
+
+from .atomic import write_json_atomic
+from .backends import check_backend
+from .config import read_config_file, unused_open3d_keys, validate_config
+from .fragments import (FRAGMENT_POINT_CLOUD, FRAGMENT_POSE_GRAPH_OPTIMIZED,
+                        fragment_frame_ranges, fragment_poses, make_fragment, rgbd_odometry)
+from .geometry_files import read_pose_graph, write_pose_graph
+from .inputs import FragmentSet, RGBDSequence, discover_input, read_fragment
+from .optimization import count_loop_closures, optimize_pose_graph
+from .pair_cache import PairCache, digest_of
+from .refinement import refine_pose_graph
+from .registration import register_fragments
+from .scene import (SCENE_GLB, SCENE_MESH, SCENE_POINTS, TRAJECTORY_LOG, TRAJECTORY_TUM,
+                    compose_frame_poses, integrate_scene, merge_fragments)
+from .state import RunState, check_out_folder, stage_key
+
+GLOBAL_POSE_GRAPH = "scene/global_registration.json"
+GLOBAL_POSE_GRAPH_OPTIMIZED = "scene/global_registration_optimized.json"
+REFINED_POSE_GRAPH = "scene/refined_registration.json"
+REFINED_POSE_GRAPH_OPTIMIZED = "scene/refined_registration_optimized.json"
+REPORT = "report.json"
+PAIR_CACHE = "cache/pairs"
+
+# The config keys each stage's result depends on (its resume key hashes them).
+STAGE_SETTINGS = {
+    "fragments": ("depth_scale", "depth_min", "depth_max", "depth_diff_max",
+                  "n_frames_per_fragment", "n_keyframes_per_n_frame", "tsdf_cubic_size",
+                  "sdf_trunc", "block_count", "preference_loop_closure_odometry",
+                  "edge_prune_threshold"),
+    "registration": ("voxel_size", "global_registration", "geotransformer_weights",
+                     "min_overlap_ratio", "ransac_max_iteration", "ransac_confidence", "seed",
+                     "icp_method"),
+    "optimization": ("voxel_size", "preference_loop_closure_registration",
+                     "edge_prune_threshold"),
+    "refinement": ("voxel_size", "icp_method", "preference_loop_closure_registration",
+                   "edge_prune_threshold"),
+    "scene": ("tsdf_cubic_size", "sdf_trunc", "block_count", "depth_max", "depth_scale",
+              "frame_rate"),
+}
+
+
+class _Run:
+    """State shared by the stages of one `reconstruct` call."""
+
+    def __init__(self, source: RGBDSequence | FragmentSet, out: Path,
+                 config: Mapping[str, Any], progress: bool):
+        self.source, self.out, self.config, self.progress = source, out, config, progress
+        self.state = RunState(out)
+        self.cache = PairCache(out / PAIR_CACHE)
+        self.report: dict[str, Any] = {"stages": {}}
+        self.key = stage_key("", config, (), _input_fingerprint(source))
+        self._clouds: list[o3d.geometry.PointCloud] | None = None
+
+    def bar(self, description: str, total: int) -> tqdm:
+        return tqdm(total=total, desc=description, unit="step", disable=not self.progress,
+                    leave=False)
+
+    def stage(self, name: str, outputs: list[str | Path], work: Callable[[], dict[str, Any]]) -> None:
+        """Run `work` unless stage `name` is already done with the same key; record it."""
+        self.key = stage_key(self.key, self.config, STAGE_SETTINGS[name])
+        paths = [self.out / p for p in outputs]
+        stored = self.state.done(name, self.key, paths)
+        if stored is not None:
+            self.report["stages"][name] = {**stored, "resumed": True}
+            return
+        start = time.perf_counter()
+        result = work()
+        result["seconds"] = round(time.perf_counter() - start, 3)
+        self.state.mark(name, self.key, result)
+        self.report["stages"][name] = {**result, "resumed": False}
+        write_json_atomic(self.out / REPORT, self.report)
+
+    @property
+    def fragment_paths(self) -> list[Path]:
+        if isinstance(self.source, FragmentSet):
+            return list(self.source.files)
+        n = len(fragment_frame_ranges(len(self.source), self.config["n_frames_per_fragment"]))
+        return [self.out / FRAGMENT_POINT_CLOUD.format(i) for i in range(n)]
+
+    @property
+    def clouds(self) -> list[o3d.geometry.PointCloud]:
+        if self._clouds is None:
+            self._clouds = [read_fragment(p) for p in self.fragment_paths]
+        return self._clouds
+
+
+def _input_fingerprint(source: RGBDSequence | FragmentSet) -> dict[str, Any]:
+    if isinstance(source, FragmentSet):
+        return {"fragments": [digest_of(p) for p in source.files]}
+    return {"frames": [[p.name, p.stat().st_size] for p in source.color_files + source.depth_files],
+            "intrinsic": np.asarray(source.intrinsic.intrinsic_matrix).tolist(),
+            "size": [source.intrinsic.width, source.intrinsic.height]}
+
+
+def make_fragments(run: _Run) -> dict[str, Any]:
+    """Stage 1: one fragment per `n_frames_per_fragment` frames, each resumable on its own."""
+    sequence, config = run.source, run.config
+    ranges = fragment_frame_ranges(len(sequence), config["n_frames_per_fragment"])
+    stats = []
+    with run.bar("fragments", len(sequence)) as bar:
+        for fragment_id, frames in enumerate(ranges):
+            name = f"fragment_{fragment_id:03d}"
+            key = stage_key(run.key, config, (), [frames.start, frames.stop])
+            outputs = [run.out / FRAGMENT_POINT_CLOUD.format(fragment_id),
+                       run.out / FRAGMENT_POSE_GRAPH_OPTIMIZED.format(fragment_id)]
+            done = run.state.done(name, key, outputs)
+            if done is None:
+                done = make_fragment(sequence, fragment_id, frames, config, run.out,
+                                     lambda: bar.update())
+                run.state.mark(name, key, done)
+            else:
+                bar.update(len(frames))
+            stats.append(done)
+    return {"fragments": len(ranges), "frames": len(sequence),
+            "odometry_failures": sum(s["odometry_failures"] for s in stats),
+            "keyframe_loop_closures": sum(s["keyframe_loop_closures"] for s in stats),
+            "keyframe_loop_closures_kept": sum(s["keyframe_loop_closures_kept"] for s in stats),
+            "fragment_points": [s["points"] for s in stats]}
+
+
+def _odometry_between_fragments(run: _Run) -> Callable[[int], np.ndarray]:
+    """Initial guess s -> s+1: odometry from fragment s's last frame to s+1's first frame."""
+    ranges = fragment_frame_ranges(len(run.source), run.config["n_frames_per_fragment"])
+
+    def init(s: int) -> np.ndarray:
+        last_in_fragment = fragment_poses(run.out, s)[-1]
+        success, last_to_next, _ = rgbd_odometry(run.source, ranges[s][-1], ranges[s + 1][0],
+                                                 np.identity(4), run.config)
+        step = last_to_next if success else np.identity(4)
+        return step @ np.linalg.inv(last_in_fragment)
+    return init
+
+
+def register(run: _Run) -> dict[str, Any]:
+    """Stage 2: the global pose graph from odometry edges and accepted loop closures."""
+    n = len(run.fragment_paths)
+    odometry_init = _odometry_between_fragments(run) if isinstance(run.source,
+                                                                   RGBDSequence) else None
+    with run.bar("registration", n * (n - 1) // 2) as bar:
+        pose_graph, edges = register_fragments(run.fragment_paths, run.clouds, run.config,
+                                               run.cache, odometry_init, lambda: bar.update())
+    write_pose_graph(run.out / GLOBAL_POSE_GRAPH, pose_graph)
+    loops = [e for e in edges if e["kind"] != "odometry"]
+    return {"backend": run.config["global_registration"], "pairs": len(edges),
+            "odometry_edges": len(edges) - len(loops),
+            "loop_closure_candidates": len(loops),
+            "loop_closures_kept": sum(e["kept"] for e in loops),
+            "loop_closures_rejected": sum(not e["kept"] for e in loops),
+            "edges": [{"source": e["source"], "target": e["target"], "kind": e["kind"],
+                       "kept": e["kept"], "reason": e["reason"],
+                       "overlap": e.get("overlap"), "fitness": e.get("fitness")}
+                      for e in edges]}
+
+
+def _optimize(run: _Run, source: str, target: str) -> dict[str, Any]:
+    graph = read_pose_graph(run.out / source)
+    optimized = optimize_pose_graph(graph, 1.4 * run.config["voxel_size"],
+                                    run.config["preference_loop_closure_registration"],
+                                    run.config["edge_prune_threshold"])
+    write_pose_graph(run.out / target, optimized)
+    return {"edges_in": len(graph.edges), "edges_out": len(optimized.edges),
+            "loop_closures_pruned": count_loop_closures(graph) - count_loop_closures(optimized)}
+
+
+def refine(run: _Run) -> dict[str, Any]:
+    """Stage 4a-b: multi-scale ICP per kept edge, then the second optimisation."""
+    optimized = read_pose_graph(run.out / GLOBAL_POSE_GRAPH_OPTIMIZED)
+    with run.bar("refinement", len(optimized.edges)) as bar:
+        refined = refine_pose_graph(run.fragment_paths, run.clouds, optimized, run.config,
+                                    run.cache, lambda: bar.update())
+    write_pose_graph(run.out / REFINED_POSE_GRAPH, refined)
+    return {"edges_refined": len(refined.edges),
+            **_optimize(run, REFINED_POSE_GRAPH, REFINED_POSE_GRAPH_OPTIMIZED)}
+
+
+def integrate(run: _Run) -> dict[str, Any]:
+    """Stage 5: the scene from the final fragment poses."""
+    final = read_pose_graph(run.out / REFINED_POSE_GRAPH_OPTIMIZED)
+    fragment_world = [np.asarray(node.pose) for node in final.nodes]
+    if isinstance(run.source, FragmentSet):
+        return merge_fragments(run.clouds, fragment_world, run.config, run.out)
+    frames_in_fragments = [fragment_poses(run.out, i) for i in range(len(fragment_world))]
+    poses = compose_frame_poses(fragment_world, frames_in_fragments)
+    with run.bar("scene", len(poses)) as bar:
+        return integrate_scene(run.source, poses, run.config, run.out, lambda: bar.update())
+
+
+def reconstruct(input: str | Path, out: str | Path,
+                config: Mapping[str, Any] | str | Path | None = None,
+                progress: bool = False) -> dict[str, Any]:
+    """Reconstruct INPUT (RGB-D folder or fragment folder) into OUT; return the report.
+
+    `config` is a dict of reconstruction-system keys, a JSON file, or None for the defaults.
+    Rerunning with the same arguments after an interruption resumes where it stopped.
+    """
+    raw = dict(config or {}) if config is None or isinstance(config, Mapping) else \
+        read_config_file(config)
+    settings = validate_config(raw)
+    out = Path(out)
+    check_out_folder(out)
+    source = discover_input(input, settings)
+    check_backend(settings["global_registration"], settings)
+    run = _Run(source, out, settings, progress)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        if isinstance(source, RGBDSequence):
+            run.stage("fragments", run.fragment_paths, lambda: make_fragments(run))
+        run.stage("registration", [GLOBAL_POSE_GRAPH], lambda: register(run))
+        run.stage("optimization", [GLOBAL_POSE_GRAPH_OPTIMIZED],
+                  lambda: _optimize(run, GLOBAL_POSE_GRAPH, GLOBAL_POSE_GRAPH_OPTIMIZED))
+        run.stage("refinement", [REFINED_POSE_GRAPH_OPTIMIZED], lambda: refine(run))
+        run.stage("scene", [SCENE_MESH, SCENE_POINTS, SCENE_GLB, TRAJECTORY_LOG,
+                            TRAJECTORY_TUM], lambda: integrate(run))
+    run.report.update({
+        "input": str(Path(input)), "input_kind": "rgbd" if isinstance(source, RGBDSequence)
+        else "fragments", "config": settings, "ignored_config_keys": unused_open3d_keys(raw),
+        "intrinsic": getattr(source, "intrinsic_source", None),
+        "outputs": {"mesh": SCENE_MESH, "points": SCENE_POINTS, "glb": SCENE_GLB,
+                    "trajectory_log": TRAJECTORY_LOG, "trajectory_tum": TRAJECTORY_TUM,
+                    "pose_graphs": [GLOBAL_POSE_GRAPH, GLOBAL_POSE_GRAPH_OPTIMIZED,
+                                    REFINED_POSE_GRAPH, REFINED_POSE_GRAPH_OPTIMIZED]}})
+    write_json_atomic(out / REPORT, run.report)
+    return run.report

@@ -1,0 +1,145 @@
+"""Stage 2: fragment registration into a global pose graph.
+
+Edges: consecutive fragments of an RGB-D sequence get an *odometry edge* (RGB-D odometry
+across the fragment boundary, refined by ICP); every other pair is a *loop-closure
+candidate* registered by the chosen back-end. Fragment folders (no frames) register every
+pair with the back-end and treat accepted consecutive pairs as odometry edges.
+
+Weak-edge rule (Open3D's, with the threshold exposed): a back-end result is rejected if its
+transformation is the identity (the back-end found nothing) or if its overlap ratio
+`information[5, 5] / min(|S|, |T|)` -- the share of the smaller cloud, voxelised at
+`voxel_size`, with a correspondence within 1.4 voxels -- is below `min_overlap_ratio`.
+Kept loop closures are `uncertain` edges, which global optimisation may still prune.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import open3d as o3d
+
+from .backends import backend_settings, register_global
+from .icp import multiscale_icp
+from .numerics import quantize_information, quantize_transform
+from .pair_cache import PairCache
+
+reg = o3d.pipelines.registration
+ODOMETRY_ICP_ITERATIONS = 50
+
+
+def overlap_ratio(information: np.ndarray, source: o3d.geometry.PointCloud,
+                  target: o3d.geometry.PointCloud) -> float:
+    """Share of the smaller cloud with a correspondence (information[5, 5] counts them)."""
+    return float(information[5, 5]) / max(min(len(source.points), len(target.points)), 1)
+
+
+def register_odometry_pair(paths: Sequence[Path], clouds: Sequence[o3d.geometry.PointCloud],
+                           s: int, t: int, init: np.ndarray, config: Mapping[str, Any],
+                           cache: PairCache) -> dict[str, Any]:
+    """ICP-verified odometry edge between consecutive fragments s and t = s + 1."""
+    settings = {"voxel_size": config["voxel_size"], "icp_method": config["icp_method"]}
+    key = cache.key("odometry-icp", paths[s], paths[t], settings, init)
+    record = cache.get(key)
+    if record is None:
+        transformation, information = multiscale_icp(
+            clouds[s], clouds[t], [config["voxel_size"]], [ODOMETRY_ICP_ITERATIONS], init,
+            config["icp_method"])
+        record = cache.put(key, transformation, information)
+    return {**record, "source": s, "target": t, "kind": "odometry", "kept": True,
+            "reason": "odometry"}
+
+
+def register_loop_closure_pair(paths: Sequence[Path],
+                               clouds: Sequence[o3d.geometry.PointCloud], s: int, t: int,
+                               config: Mapping[str, Any], cache: PairCache) -> dict[str, Any]:
+    """Back-end registration of fragments s and t, judged by the weak-edge rule."""
+    backend = config["global_registration"]
+    key = cache.key(f"global-{backend}", paths[s], paths[t], backend_settings(backend, config))
+    record = cache.get(key)
+    voxel = config["voxel_size"]
+    if record is None:
+        result = register_global(backend, clouds[s], clouds[t], config)
+        transformation = quantize_transform(result.transformation)
+        source_down = clouds[s].voxel_down_sample(voxel)
+        target_down = clouds[t].voxel_down_sample(voxel)
+        information = quantize_information(reg.get_information_matrix_from_point_clouds(
+            source_down, target_down, 1.4 * voxel, transformation))
+        record = cache.put(key, transformation, information,
+                           overlap=overlap_ratio(information, source_down, target_down),
+                           fitness=float(result.fitness))
+    if np.allclose(record["transformation"], np.identity(4)):
+        kept, reason = False, "back-end returned the identity (no registration found)"
+    elif record["overlap"] < config["min_overlap_ratio"]:
+        kept, reason = False, (f"overlap {record['overlap']:.3f} < min_overlap_ratio "
+                               f"{config['min_overlap_ratio']}")
+    else:
+        kept, reason = True, f"overlap {record['overlap']:.3f}"
+    kind = "loop_closure" if t > s + 1 else "consecutive"
+    return {**record, "source": s, "target": t, "kind": kind, "kept": kept, "reason": reason}
+
+
+def chain_poses(n_nodes: int, edges: Sequence[dict[str, Any]],
+                paths: Sequence[Path]) -> list[np.ndarray]:
+    """Initial fragment-to-world poses by breadth-first search over kept edges from node 0."""
+    poses: dict[int, np.ndarray] = {0: np.identity(4)}
+    frontier = [0]
+    kept = sorted((e for e in edges if e["kept"]), key=lambda e: (e["target"] - e["source"],
+                                                                    e["source"]))
+    while frontier:
+        node = frontier.pop(0)
+        for edge in kept:
+            s, t, transformation = edge["source"], edge["target"], edge["transformation"]
+            if s == node and t not in poses:
+                poses[t] = poses[s] @ np.linalg.inv(transformation)
+                frontier.append(t)
+            elif t == node and s not in poses:
+                poses[s] = poses[t] @ transformation
+                frontier.append(s)
+    missing = [i for i in range(n_nodes) if i not in poses]
+    if missing:
+        raise ValueError(f"fragment {paths[missing[0]]} could not be registered to any other "
+                         f"fragment ({len(missing)} fragment(s) unconnected): all its pairs "
+                         "failed the weak-edge rule; lower min_overlap_ratio or check the input")
+    return [poses[i] for i in range(n_nodes)]
+
+
+def build_pose_graph(n_nodes: int, edges: Sequence[dict[str, Any]],
+                     poses: Sequence[np.ndarray]) -> reg.PoseGraph:
+    """Pose graph with the given node poses and the kept edges (loop closures uncertain)."""
+    pose_graph = reg.PoseGraph()
+    for pose in poses:
+        pose_graph.nodes.append(reg.PoseGraphNode(np.asarray(pose)))
+    for edge in edges:
+        if edge["kept"]:
+            pose_graph.edges.append(reg.PoseGraphEdge(
+                edge["source"], edge["target"], edge["transformation"], edge["information"],
+                uncertain=edge["kind"] == "loop_closure"))
+    return pose_graph
+
+
+def candidate_pairs(n_fragments: int) -> list[tuple[int, int]]:
+    """All fragment pairs (s, t), s < t, as Open3D's reconstruction system."""
+    return [(s, t) for s in range(n_fragments) for t in range(s + 1, n_fragments)]
+
+
+def register_fragments(paths: Sequence[Path], clouds: Sequence[o3d.geometry.PointCloud],
+                       config: Mapping[str, Any], cache: PairCache,
+                       odometry_init: Callable[[int], np.ndarray] | None = None,
+                       on_pair: Callable[[], None] = lambda: None) -> tuple[
+                           reg.PoseGraph, list[dict[str, Any]]]:
+    """Register all pairs; return the global pose graph and every edge with its verdict.
+
+    `odometry_init(s)` gives the fragment s -> s + 1 initial guess from RGB-D odometry; without
+    it (fragment folders) consecutive pairs go to the back-end too.
+    """
+    edges = []
+    for s, t in candidate_pairs(len(paths)):
+        if odometry_init is not None and t == s + 1:
+            edges.append(register_odometry_pair(paths, clouds, s, t, odometry_init(s), config,
+                                                cache))
+        else:
+            edges.append(register_loop_closure_pair(paths, clouds, s, t, config, cache))
+        on_pair()
+    poses = chain_poses(len(paths), edges, paths)
+    return build_pose_graph(len(paths), edges, poses), edges

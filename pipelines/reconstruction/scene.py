@@ -1,0 +1,76 @@
+"""Stage 4: the scene -- all frames fused with their optimised poses, trajectories, glTF.
+
+RGB-D input: frame pose = fragment pose x frame-in-fragment pose; every frame is fused into
+one TSDF (VoxelBlockGrid) from which the mesh and the point cloud are extracted. Fragment
+input has no frames: the scene is the union of the posed fragments, voxelised, and the
+trajectory lists one pose per fragment.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import numpy as np
+import open3d as o3d
+
+from pipelines.io_formats import write_camera_poses_log
+
+from .fragments import integrate_frames
+from .geometry_files import canonical_point_cloud, write_mesh, write_point_cloud
+from .gltf import write_glb
+from .inputs import RGBDSequence
+from .trajectory_files import write_tum
+from .tsdf import TSDF_RESOLUTION, TSDFVolume
+
+SCENE_MESH = "scene/integrated.ply"
+SCENE_POINTS = "scene/integrated_points.ply"
+SCENE_GLB = "scene/scene.glb"
+TRAJECTORY_LOG = "scene/trajectory.log"
+TRAJECTORY_TUM = "scene/trajectory_tum.txt"
+
+
+def compose_frame_poses(fragment_poses: Sequence[np.ndarray],
+                        frame_poses_in_fragments: Sequence[Sequence[np.ndarray]]) -> list[
+                            np.ndarray]:
+    """Camera-to-world pose of every frame: fragment-to-world @ camera-to-fragment."""
+    return [np.asarray(fragment) @ np.asarray(frame)
+            for fragment, frames in zip(fragment_poses, frame_poses_in_fragments)
+            for frame in frames]
+
+
+def write_trajectories(out: Path, poses: Sequence[np.ndarray], frame_rate: float) -> None:
+    """scene/trajectory.log (Redwood) and scene/trajectory_tum.txt (TUM, index / rate)."""
+    write_camera_poses_log(out / TRAJECTORY_LOG, np.asarray(poses))
+    write_tum(out / TRAJECTORY_TUM, [i / frame_rate for i in range(len(poses))], poses)
+
+
+def integrate_scene(sequence: RGBDSequence, poses: Sequence[np.ndarray],
+                    config: Mapping[str, Any], out: Path,
+                    on_frame: Callable[[], None] = lambda: None) -> dict[str, int]:
+    """Fuse all frames, write mesh, point cloud, .glb and trajectories; return counts."""
+    volume = TSDFVolume(config, sequence.intrinsic)
+    integrate_frames(sequence, range(len(sequence)), poses, config, volume, on_frame)
+    mesh = volume.extract_triangle_mesh()
+    if mesh.is_empty():
+        raise ValueError("the scene fused to an empty mesh: check depth_scale and depth_max")
+    cloud = volume.extract_point_cloud()
+    write_mesh(out / SCENE_MESH, mesh)
+    write_point_cloud(out / SCENE_POINTS, cloud)
+    write_glb(out / SCENE_GLB, mesh)
+    write_trajectories(out, poses, config["frame_rate"])
+    return {"frames": len(poses), "mesh_vertices": len(mesh.vertices),
+            "mesh_triangles": len(mesh.triangles), "points": len(cloud.points)}
+
+
+def merge_fragments(clouds: Sequence[o3d.geometry.PointCloud], poses: Sequence[np.ndarray],
+                    config: Mapping[str, Any], out: Path) -> dict[str, int]:
+    """Union of the posed fragments at the TSDF voxel size; write cloud, .glb, trajectories."""
+    merged = o3d.geometry.PointCloud()
+    for cloud, pose in zip(clouds, poses):
+        merged += o3d.geometry.PointCloud(cloud).transform(pose)
+    merged = canonical_point_cloud(merged.voxel_down_sample(config["tsdf_cubic_size"] / TSDF_RESOLUTION))
+    write_point_cloud(out / SCENE_MESH, merged)
+    write_point_cloud(out / SCENE_POINTS, merged)
+    write_glb(out / SCENE_GLB, merged)
+    write_trajectories(out, poses, config["frame_rate"])
+    return {"fragments": len(poses), "points": len(merged.points)}

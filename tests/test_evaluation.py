@@ -1,0 +1,176 @@
+"""Trajectory ATE against hand-made trajectories; the 3DMatch pair protocol on a toy set."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+from click.testing import CliRunner
+from scipy.spatial.transform import Rotation
+
+from cli import main
+from pipelines.evaluation.pairs import (evaluate_pairs, rotation_error_degrees,
+                                        transformation_rmse)
+from pipelines.evaluation.png import encode_png
+from pipelines.evaluation.trajectory import evaluate_trajectory_files, rigid_alignment
+from pipelines.io_formats import FragmentPairs, write_camera_poses_log, write_gt_info, \
+    write_gt_log
+from pipelines.reconstruction.config import load_config
+from pipelines.reconstruction.trajectory_files import read_tum, write_tum
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+DEMO_PAIR = SHARED / "data" / "demo_pair"
+
+
+def rigid(rotvec, translation) -> np.ndarray:
+    transform = np.identity(4)
+    transform[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    transform[:3, 3] = translation
+    return transform
+
+
+def test_rigid_alignment_recovers_a_known_motion():
+    rng = np.random.default_rng(1)
+    points = rng.normal(size=(20, 3))
+    motion = rigid([0.3, -0.2, 0.9], [1.0, -2.0, 0.5])
+    moved = points @ motion[:3, :3].T + motion[:3, 3]
+    assert np.allclose(rigid_alignment(points, moved), motion, atol=1e-12)
+
+
+def square_trajectory(offset: float) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Ground truth on a square's corners; estimate = moved copy with +-offset in z.
+
+    The z offsets alternate in sign (z = offset * sign(x * y)), which no rigid motion can
+    absorb, so after alignment every frame's error is exactly `offset`.
+    """
+    corners = [(1, 1), (-1, 1), (-1, -1), (1, -1)]
+    motion = rigid([0.1, 0.4, -1.2], [3.0, 0.5, -1.0])
+    ground_truth, estimated = [], []
+    for k, (x, y) in enumerate(corners):
+        pose = rigid([0, 0, 0.5 * k], [x, y, 0.0])
+        ground_truth.append(pose)
+        perturbed = pose.copy()
+        perturbed[2, 3] = offset * np.sign(x * y)
+        estimated.append(motion @ perturbed)
+    return ground_truth, estimated
+
+
+def test_ate_of_hand_made_trajectory(tmp_path):
+    ground_truth, estimated = square_trajectory(0.05)
+    write_camera_poses_log(tmp_path / "gt.log", np.array(ground_truth))
+    write_tum(tmp_path / "est.txt", [k / 30.0 for k in range(4)], estimated)
+    result = evaluate_trajectory_files(tmp_path / "est.txt", tmp_path / "gt.log")
+    assert result.ate_rmse == pytest.approx(0.05, abs=1e-8)
+    assert np.allclose(result.errors, 0.05, atol=1e-8)
+    stamps, poses = read_tum(tmp_path / "est.txt")
+    assert np.allclose(poses[2], estimated[2], atol=1e-8) and stamps[3] == pytest.approx(0.1)
+
+
+def test_ate_cli_writes_plot_and_json(tmp_path):
+    ground_truth, estimated = square_trajectory(0.02)
+    write_camera_poses_log(tmp_path / "gt.log", np.array(ground_truth))
+    write_camera_poses_log(tmp_path / "est.log", np.array(estimated))
+    result = CliRunner().invoke(main, ["evaluate", "trajectory", str(tmp_path / "est.log"),
+                                       str(tmp_path / "gt.log"), "--output",
+                                       str(tmp_path / "ate.json")])
+    assert result.exit_code == 0, result.output
+    assert "ATE RMSE 0.0200 m over 4 frames" in result.output
+    image = np.asarray(o3d.io.read_image(str(tmp_path / "est_ate.png")))
+    assert image.shape == (360, 640, 3) and (image != 255).any()
+    assert json.loads((tmp_path / "ate.json").read_text())["ate_rmse"] == pytest.approx(0.02)
+
+
+def test_ate_cli_bad_file_is_one_line(tmp_path):
+    (tmp_path / "est.txt").write_text("0.0 1 2 3\n")
+    write_camera_poses_log(tmp_path / "gt.log", np.array(square_trajectory(0.0)[0]))
+    result = CliRunner().invoke(main, ["evaluate", "trajectory", str(tmp_path / "est.txt"),
+                                       str(tmp_path / "gt.log")])
+    assert result.exit_code == 2
+    assert result.output.strip().count("\n") == 0 and "est.txt:1" in result.output
+
+
+def test_png_encoder_round_trips(tmp_path):
+    image = np.random.default_rng(0).integers(0, 256, size=(7, 5, 3), dtype=np.uint8)
+    (tmp_path / "x.png").write_bytes(encode_png(image))
+    assert np.array_equal(np.asarray(o3d.io.read_image(str(tmp_path / "x.png"))), image)
+
+
+def test_transformation_rmse_by_hand():
+    ground_truth = rigid([0.2, 0.1, -0.3], [1.0, 2.0, 3.0])
+    information = np.diag([4.0, 4, 4, 1, 1, 1])
+    near = ground_truth @ rigid([0, 0, 0], [0.09, 0.12, 0.0])      # |t| = 0.15
+    assert transformation_rmse(near, ground_truth, information) == pytest.approx(0.15)
+    far = ground_truth @ rigid([0, 0, 0], [0.12, 0.16, 0.0])       # |t| = 0.20
+    assert transformation_rmse(far, ground_truth, information) == pytest.approx(0.2)
+    turned = ground_truth @ rigid([0, 0, 0.2], [0, 0, 0])          # q_z = sin(0.1)
+    assert transformation_rmse(turned, ground_truth, np.identity(6)) == \
+        pytest.approx(np.sin(0.1))
+    assert rotation_error_degrees(turned, ground_truth) == pytest.approx(np.degrees(0.2))
+
+
+@pytest.fixture(scope="module")
+def toy_dataset(tmp_path_factory):
+    """Scene of 5 fragments: 0, 1, 2, 4 rigid copies of a real 3DMatch fragment, 3 noise.
+
+    gt.log pairs (0,1) (0,2) (0,3) (0,4) (1,3) (2,4). Copies of one cloud register; the
+    noise cloud cannot. Non-consecutive pairs: (0,2) ok, (0,3) fails, (0,4) ok, (1,3)
+    fails, (2,4) ok -> RR = 3/5 by hand; feature matching works on 4 of 6 pairs.
+    """
+    scene = tmp_path_factory.mktemp("toy") / "toy-scene"
+    scene.mkdir()
+    base = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.load(DEMO_PAIR / "ref.npy")))
+    base = base.voxel_down_sample(0.03)
+    rng = np.random.default_rng(0)
+    lo, hi = base.get_min_bound(), base.get_max_bound()
+    noise = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(
+        rng.uniform(lo, hi, size=(len(base.points), 3))))
+    motions = {0: np.identity(4), 1: rigid([0, 0, 0.2], [0.1, 0, 0]),
+               2: rigid([0, 0, 0.5], [0.5, 0.2, 0.1]), 3: rigid([0.3, 0, 1.0], [2.0, -1.0, 0.5]),
+               4: rigid([0.7, 0.7, 0], [-0.3, 0.4, 0.2])}
+    for k, motion in motions.items():
+        cloud = o3d.geometry.PointCloud(noise if k == 3 else base).transform(motion)
+        o3d.io.write_point_cloud(str(scene / f"cloud_bin_{k}.ply"), cloud)
+    pairs = [(0, 1), (0, 2), (0, 3), (0, 4), (1, 3), (2, 4)]
+    write_gt_log(scene / "gt.log", FragmentPairs(5, {
+        (i, j): motions[i] @ np.linalg.inv(motions[j]) for i, j in pairs}))
+    write_gt_info(scene / "gt.info", FragmentPairs(5, {p: np.identity(6) for p in pairs}))
+    return scene.parent
+
+
+pytestmark_pairs = pytest.mark.skipif(not DEMO_PAIR.is_dir(), reason="../shared/data absent")
+
+
+@pytestmark_pairs
+def test_pairs_protocol_reproduces_hand_computed_recall(toy_dataset):
+    config = load_config(None, {"voxel_size": 0.05})
+    result = evaluate_pairs(toy_dataset, ["fpfh-ransac"], config)
+    row = result["table"]["fpfh-ransac"]["toy-scene"]
+    assert row["pairs"] == 6 and row["recall_pairs"] == 5
+    assert row["registration_recall"] == pytest.approx(3 / 5)
+    assert row["feature_matching_recall"] == pytest.approx(4 / 6)
+    assert row["rre_degrees"] < 2 and row["rte_metres"] < 0.05
+    assert result["table"]["fpfh-ransac"]["mean"]["registration_recall"] == pytest.approx(0.6)
+    noise_pairs = [p for p in result["pairs"] if 3 in (p["source"], p["target"])]
+    assert all(p["rmse"] >= 0.2 and p["inlier_ratio"] < 0.05 for p in noise_pairs)
+
+
+@pytestmark_pairs
+def test_pairs_cli_prints_one_table_for_several_backends(toy_dataset, tmp_path):
+    result = CliRunner().invoke(main, ["evaluate", "pairs", str(toy_dataset), "--backend",
+                                       "fpfh-ransac", "--backend", "fgr", "--output",
+                                       str(tmp_path / "pairs.json")])
+    assert result.exit_code == 0, result.output
+    rows = [line.split() for line in result.output.splitlines()[2:]]
+    assert [(r[0], r[1]) for r in rows] == [("fpfh-ransac", "toy-scene"), ("fpfh-ransac", "mean"),
+                                            ("fgr", "toy-scene"), ("fgr", "mean")]
+    assert float(rows[0][5]) == pytest.approx(0.6)
+    saved = json.loads((tmp_path / "pairs.json").read_text())
+    assert len(saved["pairs"]) == 12
+
+
+def test_pairs_cli_bad_dataset(tmp_path):
+    result = CliRunner().invoke(main, ["evaluate", "pairs", str(tmp_path), "--backend",
+                                       "fpfh-ransac"])
+    assert result.exit_code == 2 and "gt.log" in result.output

@@ -1,0 +1,156 @@
+"""End-to-end multiway reconstruction on the real RGB-D frames of ../shared/data."""
+from __future__ import annotations
+
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pygltflib
+import pytest
+
+from pipelines import reconstruct
+from pipelines.evaluation.trajectory import evaluate_trajectory_files
+from pipelines.io_formats import read_camera_poses_log
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+FRAMES = SHARED / "data" / "rgbd_frames"
+REPO = Path(__file__).resolve().parents[1]
+# 5 frames: fragments of 2 frames give 3 fragments, i.e. 2 odometry edges and 1 loop closure;
+# a 1.2 cm TSDF voxel keeps the test quick.
+CONFIG = {"global_registration": "fpfh-ransac", "n_frames_per_fragment": 2,
+          "tsdf_cubic_size": 6.0}
+
+pytestmark = pytest.mark.skipif(not FRAMES.is_dir(), reason="../shared/data/rgbd_frames absent")
+
+
+@pytest.fixture(scope="module")
+def run(tmp_path_factory):
+    out = tmp_path_factory.mktemp("reconstruction")
+    return out, reconstruct(FRAMES, out, CONFIG)
+
+
+def test_mesh_is_non_empty_and_coloured(run):
+    out, report = run
+    mesh = o3d.io.read_triangle_mesh(str(out / "scene" / "integrated.ply"))
+    assert len(mesh.vertices) > 20000 and len(mesh.triangles) > 20000
+    assert mesh.has_vertex_colors()
+    assert report["stages"]["scene"]["mesh_vertices"] == len(mesh.vertices)
+    assert len(o3d.io.read_point_cloud(str(out / "scene" / "integrated_points.ply")).points)
+
+
+def test_trajectory_matches_given_poses(run):
+    out, _ = run
+    result = evaluate_trajectory_files(out / "scene" / "trajectory.log",
+                                       FRAMES / "odometry.log")
+    assert result.summary["frames"] == 5
+    assert result.ate_rmse < 0.01  # metres; measured ~0.001
+    estimated = read_camera_poses_log(out / "scene" / "trajectory.log")
+    given = read_camera_poses_log(FRAMES / "odometry.log")
+    for k in range(1, 5):  # relative motion from frame 0, so no alignment is involved
+        ours = np.linalg.inv(estimated[0]) @ estimated[k]
+        theirs = np.linalg.inv(given[0]) @ given[k]
+        assert np.linalg.norm(ours[:3, 3] - theirs[:3, 3]) < 0.01
+        cosine = (np.trace(ours[:3, :3].T @ theirs[:3, :3]) - 1) / 2
+        assert np.degrees(np.arccos(min(cosine, 1.0))) < 1.0
+
+
+def test_tum_trajectory_agrees_with_log(run):
+    out, _ = run
+    log = evaluate_trajectory_files(out / "scene" / "trajectory.log", FRAMES / "odometry.log")
+    tum = evaluate_trajectory_files(out / "scene" / "trajectory_tum.txt",
+                                    FRAMES / "odometry.log")
+    assert tum.summary["frames"] == 5
+    assert abs(tum.ate_rmse - log.ate_rmse) < 1e-6
+
+
+def test_glb_loads_back_with_vertex_colours(run):
+    out, _ = run
+    mesh = o3d.io.read_triangle_mesh(str(out / "scene" / "integrated.ply"))
+    gltf = pygltflib.GLTF2.load_binary(str(out / "scene" / "scene.glb"))
+    primitive = gltf.meshes[0].primitives[0]
+    assert gltf.accessors[primitive.attributes.POSITION].count == len(mesh.vertices)
+    assert gltf.accessors[primitive.attributes.COLOR_0].count == len(mesh.vertices)
+    assert gltf.accessors[primitive.indices].count == 3 * len(mesh.triangles)
+    view = gltf.bufferViews[gltf.accessors[primitive.attributes.POSITION].bufferView]
+    positions = np.frombuffer(gltf.binary_blob()[view.byteOffset:view.byteOffset
+                                                 + view.byteLength], dtype=np.float32)
+    assert np.allclose(positions.reshape(-1, 3), np.asarray(mesh.vertices), atol=1e-6)
+
+
+def test_outputs_and_report(run):
+    out, report = run
+    for name in ("global_registration", "global_registration_optimized",
+                 "refined_registration", "refined_registration_optimized"):
+        assert len(o3d.io.read_pose_graph(str(out / "scene" / f"{name}.json")).nodes) == 3
+    assert sorted(p.name for p in (out / "fragments").glob("*.ply")) == [
+        "fragment_000.ply", "fragment_001.ply", "fragment_002.ply"]
+    on_disk = json.loads((out / "report.json").read_text())
+    assert on_disk["stages"].keys() == report["stages"].keys() == {
+        "fragments", "registration", "optimization", "refinement", "scene"}
+    registration = on_disk["stages"]["registration"]
+    assert registration["odometry_edges"] == 2 and registration["loop_closure_candidates"] == 1
+    assert registration["loop_closures_kept"] + registration["loop_closures_rejected"] == 1
+    assert all("seconds" in stage for stage in on_disk["stages"].values())
+
+
+def test_rerun_resumes_everything(run):
+    out, _ = run
+    before = (out / "scene" / "trajectory.log").read_bytes()
+    report = reconstruct(FRAMES, out, CONFIG)
+    assert all(stage["resumed"] for stage in report["stages"].values())
+    assert (out / "scene" / "trajectory.log").read_bytes() == before
+
+
+def test_changed_backend_keeps_fragments_and_redoes_registration(run, tmp_path):
+    out, _ = run
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    report = reconstruct(FRAMES, copy, {**CONFIG, "global_registration": "fgr"})
+    assert report["stages"]["fragments"]["resumed"]
+    assert not report["stages"]["registration"]["resumed"]
+    assert report["stages"]["registration"]["backend"] == "fgr"
+
+
+def test_resume_after_kill_gives_same_trajectory(run, tmp_path):
+    out, _ = run
+    killed = tmp_path / "killed"
+    code = (f"import sys; sys.path.insert(0, {str(REPO)!r}); from pipelines import reconstruct; "
+            f"reconstruct({str(FRAMES)!r}, {str(killed)!r}, {CONFIG!r})")
+    process = subprocess.Popen([sys.executable, "-c", code])
+    deadline = time.monotonic() + 120
+    while not (killed / ".state" / "fragments.json").exists():
+        assert process.poll() is None, "the run ended before it could be killed"
+        assert time.monotonic() < deadline
+        time.sleep(0.02)
+    process.send_signal(signal.SIGKILL)
+    process.wait()
+    assert not (killed / "scene" / "trajectory.log").exists(), "killed too late to test resume"
+    report = reconstruct(FRAMES, killed, CONFIG)
+    assert report["stages"]["fragments"]["resumed"]
+    assert ((killed / "scene" / "trajectory.log").read_bytes()
+            == (out / "scene" / "trajectory.log").read_bytes())
+    assert ((killed / "scene" / "integrated.ply").read_bytes()
+            == (out / "scene" / "integrated.ply").read_bytes())
+
+
+def test_fragment_folder_input_skips_stage_one(run, tmp_path):
+    out, _ = run
+    folder = tmp_path / "fragments"
+    folder.mkdir()
+    for i in range(3):
+        shutil.copy(out / "fragments" / f"fragment_{i:03d}.ply", folder / f"cloud_bin_{i}.ply")
+    report = reconstruct(folder, tmp_path / "out", CONFIG)
+    assert report["input_kind"] == "fragments" and "fragments" not in report["stages"]
+    poses = read_camera_poses_log(tmp_path / "out" / "scene" / "trajectory.log")
+    rgbd = o3d.io.read_pose_graph(str(out / "scene" / "refined_registration_optimized.json"))
+    assert len(poses) == 3
+    for pose, node in zip(poses, rgbd.nodes):
+        assert np.linalg.norm(pose[:3, 3] - np.asarray(node.pose)[:3, 3]) < 0.02
+    gltf = pygltflib.GLTF2.load_binary(str(tmp_path / "out" / "scene" / "scene.glb"))
+    assert gltf.meshes[0].primitives[0].mode == pygltflib.POINTS

@@ -1,0 +1,185 @@
+"""Bad input and settings give clear errors naming the file (Python and CLI)."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+from click.testing import CliRunner
+
+from cli import main
+from pipelines import reconstruct
+from pipelines.reconstruction.config import DEFAULT_CONFIG, load_config
+from pipelines.reconstruction.inputs import FragmentSet, RGBDSequence, discover_input
+
+SHARED = Path(__file__).resolve().parents[1].parent / "shared"
+FRAMES = SHARED / "data" / "rgbd_frames"
+needs_frames = pytest.mark.skipif(not FRAMES.is_dir(), reason="../shared/data absent")
+
+
+@pytest.fixture
+def frames(tmp_path):
+    copy = tmp_path / "frames"
+    shutil.copytree(FRAMES, copy)
+    for path in copy.rglob("*"):
+        path.chmod(0o644 if path.is_file() else 0o755)
+    return copy
+
+
+def error_of(path, config=None) -> str:
+    with pytest.raises(ValueError) as info:
+        discover_input(path, load_config(None, config))
+    return str(info.value)
+
+
+@needs_frames
+def test_valid_folder_is_discovered(frames):
+    sequence = discover_input(frames, load_config())
+    assert isinstance(sequence, RGBDSequence) and len(sequence) == 5
+    assert sequence.intrinsic.get_focal_length() == (525.0, 525.0)
+    assert sequence.intrinsic_source.endswith("camera_intrinsic.json")
+
+
+@needs_frames
+def test_primesense_default_without_intrinsics(frames):
+    (frames / "camera_intrinsic.json").unlink()
+    sequence = discover_input(frames, load_config())
+    assert "PrimeSense" in sequence.intrinsic_source
+
+
+@needs_frames
+def test_image_folder_layout_is_accepted(frames):
+    (frames / "color").rename(frames / "image")
+    assert len(discover_input(frames, load_config())) == 5
+
+
+@needs_frames
+def test_missing_depth_names_the_colour_file(frames):
+    (frames / "depth" / "00003.png").unlink()
+    message = error_of(frames)
+    assert "00003.jpg" in message and "no depth image" in message
+
+
+@needs_frames
+def test_extra_depth_names_the_depth_file(frames):
+    shutil.copy(frames / "depth" / "00004.png", frames / "depth" / "00005.png")
+    message = error_of(frames)
+    assert "00005.png" in message and "no colour image" in message
+
+
+@needs_frames
+def test_unreadable_image_is_named(frames):
+    (frames / "color" / "00002.jpg").write_bytes(b"not an image at all")
+    message = error_of(frames)
+    assert "00002.jpg" in message and "not a readable" in message
+
+
+@needs_frames
+def test_truncated_depth_is_named(frames):
+    path = frames / "depth" / "00000.png"
+    path.write_bytes(path.read_bytes()[:200])
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        message = error_of(frames)
+    assert "00000.png" in message and "truncated" in message
+
+
+@needs_frames
+def test_wrong_depth_scale_is_explained(frames):
+    message = error_of(frames, {"depth_scale": 1.0})
+    assert "00000.png" in message and "depth_scale" in message and "1000" in message
+
+
+@needs_frames
+def test_eight_bit_depth_is_refused(frames):
+    path = frames / "depth" / "00000.png"
+    depth = np.asarray(o3d.io.read_image(str(path)))
+    o3d.io.write_image(str(path), o3d.geometry.Image((depth // 16).astype(np.uint8)))
+    message = error_of(frames)
+    assert "00000.png" in message and "16-bit" in message
+
+
+@needs_frames
+def test_colour_depth_size_mismatch_names_both(frames):
+    path = frames / "color" / "00000.jpg"
+    color = np.asarray(o3d.io.read_image(str(path)))
+    o3d.io.write_image(str(path), o3d.geometry.Image(np.ascontiguousarray(color[:240, :320])))
+    message = error_of(frames)
+    assert "00000.jpg" in message and "00000.png" in message and "320x240" in message
+
+
+@needs_frames
+def test_intrinsics_of_another_size_are_refused(frames):
+    intrinsic = json.loads((frames / "camera_intrinsic.json").read_text())
+    intrinsic["width"] = 320
+    (frames / "camera_intrinsic.json").write_text(json.dumps(intrinsic))
+    assert "320x480" in error_of(frames)
+
+
+def test_empty_folder(tmp_path):
+    assert "is empty" in error_of(tmp_path)
+
+
+def test_unrelated_folder(tmp_path):
+    (tmp_path / "notes.txt").write_text("x")
+    assert "no depth/ folder and no *.ply" in error_of(tmp_path)
+
+
+def test_fragment_folder_with_one_file(tmp_path):
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.random.rand(10, 3)))
+    o3d.io.write_point_cloud(str(tmp_path / "cloud_bin_0.ply"), cloud)
+    message = error_of(tmp_path)
+    assert "cloud_bin_0.ply" in message and "at least two" in message
+
+
+def test_fragment_folder_natural_order(tmp_path):
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.random.rand(10, 3)))
+    for i in (10, 2, 1):
+        o3d.io.write_point_cloud(str(tmp_path / f"cloud_bin_{i}.ply"), cloud)
+    found = discover_input(tmp_path, load_config())
+    assert isinstance(found, FragmentSet)
+    assert [p.name for p in found.files] == ["cloud_bin_1.ply", "cloud_bin_2.ply",
+                                             "cloud_bin_10.ply"]
+
+
+def test_config_defaults_aliases_and_errors(tmp_path):
+    config = load_config()
+    assert config == {**DEFAULT_CONFIG}
+    assert config["global_registration"] == "geotransformer"
+    assert load_config(None, {"global_registration": "ransac"})["global_registration"] == \
+        "fpfh-ransac"
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps({"voxel_size": 0.04, "name": "open3d", "template_fragment": "x"}))
+    assert load_config(path, {"voxel_size": None})["voxel_size"] == 0.04
+    assert load_config(path, {"voxel_size": 0.03})["voxel_size"] == 0.03
+    with pytest.raises(ValueError, match="voxl_size"):
+        load_config(None, {"voxl_size": 1})
+    with pytest.raises(ValueError, match="global_registration"):
+        load_config(None, {"global_registration": "icp"})
+    with pytest.raises(ValueError, match="n_frames_per_fragment"):
+        load_config(None, {"n_frames_per_fragment": 0})
+    path.write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        load_config(path)
+
+
+@needs_frames
+def test_out_folder_with_other_files_is_refused(tmp_path):
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "thesis.tex").write_text("precious")
+    with pytest.raises(ValueError, match="not empty"):
+        reconstruct(FRAMES, out, {"global_registration": "fpfh-ransac"})
+
+
+@needs_frames
+def test_cli_bad_input_is_one_line_and_exit_code_2(frames, tmp_path):
+    (frames / "depth" / "00001.png").unlink()
+    result = CliRunner().invoke(main, ["reconstruct", str(frames), "--out",
+                                       str(tmp_path / "out"), "--backend", "fpfh-ransac"])
+    assert result.exit_code == 2
+    lines = result.output.strip().splitlines()
+    assert len(lines) == 1 and "00001.jpg" in lines[0] and lines[0].startswith("Error:")
+    assert not (tmp_path / "out").exists()
