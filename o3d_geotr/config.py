@@ -57,6 +57,24 @@ class GeoTransformerConfig:
     def replace(self, **changes) -> "GeoTransformerConfig":
         return dataclasses.replace(self, **changes)
 
+    def to_dict(self) -> dict:
+        """Plain-JSON form, saved inside the project's checkpoints and run folders."""
+        return dataclasses.asdict(self)
+
+
+def config_from_dict(data: dict) -> GeoTransformerConfig:
+    """Inverse of `GeoTransformerConfig.to_dict` (unknown keys are an error)."""
+    data = dict(data)
+    known = {f.name for f in dataclasses.fields(GeoTransformerConfig)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"unknown model config keys: {', '.join(unknown)}")
+    data["lgr"] = LGRConfig(**data.get("lgr", {}))
+    for key in ("neighbor_limits", "blocks"):
+        if data.get(key) is not None:
+            data[key] = tuple(data[key])
+    return GeoTransformerConfig(**data)
+
 
 CONFIGS: dict[str, GeoTransformerConfig] = {
     "3dmatch": GeoTransformerConfig(

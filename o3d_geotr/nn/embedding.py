@@ -19,7 +19,7 @@ from torch import nn
 # Table step in sinusoid-argument units (distance / sigma_d, angle / sigma_a).
 TABLE_STEP = 1.0 / 1024
 # Rows (i) of the N x N embedding built at once by the tabulated path.
-EMBEDDING_CHUNK_ROWS = 64
+EMBEDDING_CHUNK_ROWS = 16
 
 
 class SinusoidalPositionalEmbedding(nn.Module):
@@ -60,7 +60,8 @@ def triplet_angles(points: torch.Tensor, anchors: slice, knn_indices: torch.Tens
 
 
 class ProjectedSinusoidTable:
-    """f(x) = proj(sinusoid(x)) sampled at x = 0, h, 2h, ...; evaluated by linear interpolation."""
+    """f(x) = proj(sinusoid(x)) sampled at x = 0, h, 2h, ...; evaluated by linear interpolation
+    as value[i] + frac * delta[i] (two row gathers and one multiply-add per lookup)."""
 
     def __init__(self, sinusoid: SinusoidalPositionalEmbedding, proj: nn.Linear, x_max: float,
                  step: float = TABLE_STEP):
@@ -70,15 +71,18 @@ class ProjectedSinusoidTable:
         # Sinusoid and projection in float64 so the table itself adds no rounding.
         omegas = grid.unsqueeze(1) * sinusoid.div_term.double().unsqueeze(0)
         emb = torch.stack([torch.sin(omegas), torch.cos(omegas)], dim=2).reshape(count, -1)
-        self.values = (emb @ proj.weight.double().T + proj.bias.double()).to(proj.weight.dtype)
+        values = emb @ proj.weight.double().T + proj.bias.double()
+        self.values = values[:-1].to(proj.weight.dtype)
+        self.deltas = (values[1:] - values[:-1]).to(proj.weight.dtype)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        position = x / self.step
-        index = position.floor().clamp(0, len(self.values) - 2)
-        frac = (position - index).unsqueeze(-1)
+        """f at every entry of x: shape x.shape + (d,)."""
+        position = (x / self.step).reshape(-1)
+        index = position.floor().clamp(0, len(self.values) - 1)
+        frac = (position - index).unsqueeze(1)
         index = index.long()
-        low, high = self.values[index], self.values[index + 1]
-        return torch.lerp(low, high, frac.to(low.dtype))
+        out = torch.index_select(self.values, 0, index) + frac * torch.index_select(self.deltas, 0, index)
+        return out.reshape(*x.shape, -1)
 
 
 class GeometricStructureEmbedding(nn.Module):
@@ -126,7 +130,18 @@ class GeometricStructureEmbedding(nn.Module):
         a_table = ProjectedSinusoidTable(self.embedding, self.proj_a, 180.0 / self.sigma_a)
 
         def make_rows(rows: slice) -> torch.Tensor:
-            angles = triplet_angles(points, rows, knn)
-            return d_table(dist[rows] / self.sigma_d) + self._reduce(a_table(angles * self.factor_a))
+            angles = triplet_angles(points, rows, knn) * self.factor_a        # (r, N, k)
+            reduced = None
+            for x in angles.unbind(dim=-1):       # one neighbour at a time keeps blocks small
+                emb = a_table(x)
+                if reduced is None:
+                    reduced = emb
+                elif self.reduction_a == "max":
+                    reduced = torch.maximum(reduced, emb)
+                else:
+                    reduced = reduced + emb
+            if self.reduction_a == "mean":
+                reduced = reduced / angles.shape[-1]
+            return d_table(dist[rows] / self.sigma_d) + reduced
 
         return dist, knn, make_rows

@@ -1,0 +1,257 @@
+"""Open3D-style registration API: `load_model`, `registration_geotransformer`.
+
+Conventions follow `open3d.pipelines.registration`: the returned transformation maps the
+*source* cloud onto the *target* cloud (GeoTransformer's src -> ref), fitness / inlier_rmse /
+correspondence_set are Open3D's own evaluation at `max_correspondence_distance`.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import torch
+from scipy.spatial import cKDTree
+
+from .checkpoint import check_state_dict, read_checkpoint
+from .config import GeoTransformerConfig, config_from_dict, get_config
+from .inputs import (as_points, check_not_empty, drop_non_finite, limit_points, voxel_downsample,
+                     warn_if_wrong_units)
+from .model import GeoTransformer
+from .ops.pyramid import calibrate_neighbor_limits, stage_points
+from .registration.procrustes import weighted_procrustes
+
+reg = o3d.pipelines.registration
+
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "geotransformer_synth.pth"
+ESTIMATIONS = ("lgr", "svd", "ransac")
+MIN_INPUT_POINTS = 16
+
+
+@dataclass
+class Correspondences:
+    """Point correspondences found by GeoTransformer, for users who run their own solver.
+
+    Points are in the caller's units and frames; indices point into the clouds the caller
+    passed (nearest input point of each matched fine-level point).
+    """
+    source_points: np.ndarray          # (C, 3)
+    target_points: np.ndarray          # (C, 3)
+    scores: np.ndarray                 # (C,) matching confidence
+    source_indices: np.ndarray         # (C,) int64
+    target_indices: np.ndarray         # (C,) int64
+    transformation: np.ndarray         # (4, 4) source -> target, from the chosen estimation
+    timings: dict = field(default_factory=dict)
+
+    def as_vector2i(self) -> o3d.utility.Vector2iVector:
+        """(source, target) index pairs, as Open3D's `correspondence_set` holds them."""
+        return o3d.utility.Vector2iVector(np.stack([self.source_indices, self.target_indices], 1)
+                                          .astype(np.int32))
+
+
+@dataclass
+class _Prepared:
+    points: np.ndarray       # model-frame points fed to the network
+    original: np.ndarray     # caller's finite points (caller units)
+    kept: np.ndarray         # caller row index of each `original` row
+
+
+class GeoTransformerRegistration:
+    """A loaded model plus its pre-processing; reuse it across calls to avoid reloading."""
+
+    def __init__(self, model: GeoTransformer, neighbor_limits: list[int] | None):
+        self.model = model.eval()
+        self.cfg: GeoTransformerConfig = model.cfg
+        self.neighbor_limits = list(neighbor_limits) if neighbor_limits is not None else None
+
+    @property
+    def device(self) -> torch.device:
+        return self.model.device
+
+    @property
+    def min_superpoints(self) -> int:
+        return self.cfg.angle_k + 1
+
+    # -- pre-processing ---------------------------------------------------------------
+    def _prepare(self, cloud, name: str, voxel_size: float | None, scale: float | None,
+                 max_points: int | None, seed: int) -> _Prepared:
+        points = as_points(cloud, name)
+        check_not_empty(points, name, MIN_INPUT_POINTS)
+        original, kept = drop_non_finite(points, name, MIN_INPUT_POINTS)
+        factor = 1.0 if scale is None else float(scale)
+        if not factor > 0 or not np.isfinite(factor):
+            raise ValueError(f"scale must be a positive number (e.g. 0.001 for millimetres), got {scale}")
+        model_points = original * factor
+        if scale is None:
+            warn_if_wrong_units(model_points, name, self.cfg.voxel_size)
+        if voxel_size is not None:
+            if not voxel_size > 0:
+                raise ValueError(f"voxel_size must be positive (metres) or None, got {voxel_size}")
+            model_points = voxel_downsample(model_points, voxel_size)
+        model_points = limit_points(model_points, max_points, seed)
+        self._check_pyramid(model_points, name)
+        return _Prepared(model_points.astype(np.float32), original, kept)
+
+    def _check_pyramid(self, points: np.ndarray, name: str) -> None:
+        stages, _ = stage_points(points.astype(np.float32), np.array([len(points)]),
+                                 self.cfg.num_stages, self.cfg.voxel_size)
+        coarse_voxel = self.cfg.voxel_size * 2 ** (self.cfg.num_stages - 1)
+        if len(stages[-1]) < self.min_superpoints:
+            raise ValueError(
+                f"{name} is too small for the {self.cfg.num_stages}-stage pyramid: its {len(points)} "
+                f"points give {len(stages[-1])} superpoints at the coarsest {coarse_voxel:g} m voxel, "
+                f"and at least {self.min_superpoints} are needed; the cloud must span at least "
+                f"{self.min_superpoints} cells of {coarse_voxel:g} m (check its units, or pass scale=)")
+
+    def _limits(self, ref: np.ndarray, src: np.ndarray) -> list[int]:
+        if self.neighbor_limits is None:
+            points = np.concatenate([ref, src]).astype(np.float32)
+            self.neighbor_limits = calibrate_neighbor_limits(
+                [(points, np.array([len(ref), len(src)]))], self.cfg.num_stages,
+                self.cfg.voxel_size, self.cfg.init_radius)
+        return self.neighbor_limits
+
+    # -- matching -----------------------------------------------------------------------
+    def match(self, source, target, voxel_size: float | None = 0.025, scale: float | None = None,
+              max_points: int | None = 30000, estimation: str = "lgr", seed: int = 0
+              ) -> Correspondences:
+        """Correspondences and transformation (source -> target) for a pair of clouds."""
+        if estimation not in ESTIMATIONS:
+            raise ValueError(f"estimation must be one of {', '.join(ESTIMATIONS)}, got {estimation!r}")
+        timings = {}
+        t0 = time.perf_counter()
+        src = self._prepare(source, "source", voxel_size, scale, max_points, seed)
+        ref = self._prepare(target, "target", voxel_size, scale, max_points, seed)
+        pyramid = self.model.pyramid(ref.points, src.points, self._limits(ref.points, src.points))
+        timings["preprocess"] = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            out = self.model(pyramid)
+        timings["network"] = time.perf_counter() - t0
+        factor = 1.0 if scale is None else float(scale)
+        src_pts = out["src_corr_points"].double().cpu().numpy() / factor
+        ref_pts = out["ref_corr_points"].double().cpu().numpy() / factor
+        scores = out["corr_scores"].double().cpu().numpy()
+        transform = out["estimated_transform"].double().cpu().numpy()
+        transform[:3, 3] /= factor
+        t0 = time.perf_counter()
+        if estimation != "lgr" and len(scores) >= 3:
+            transform = _estimate(src_pts, ref_pts, scores, estimation, self.cfg.lgr.acceptance_radius / factor, seed)
+        timings["estimation"] = time.perf_counter() - t0
+        return Correspondences(src_pts, ref_pts, scores, _nearest_rows(src, src_pts),
+                               _nearest_rows(ref, ref_pts), transform, timings)
+
+    def register(self, source, target, voxel_size: float | None = 0.025,
+                 max_correspondence_distance: float | None = None, **kwargs) -> reg.RegistrationResult:
+        """`RegistrationResult` (source -> target) evaluated on the caller's clouds."""
+        corr = self.match(source, target, voxel_size=voxel_size, **kwargs)
+        scale = kwargs.get("scale") or 1.0
+        if max_correspondence_distance is None:
+            max_correspondence_distance = 1.5 * (voxel_size or self.cfg.voxel_size) / scale
+        return evaluate(source, target, corr.transformation, max_correspondence_distance)
+
+
+def _nearest_rows(prepared: _Prepared, points: np.ndarray) -> np.ndarray:
+    if len(points) == 0:
+        return np.zeros(0, dtype=np.int64)
+    _, rows = cKDTree(prepared.original).query(points)
+    return prepared.kept[rows].astype(np.int64)
+
+
+def _estimate(src: np.ndarray, ref: np.ndarray, scores: np.ndarray, estimation: str,
+              distance: float, seed: int) -> np.ndarray:
+    """Weighted SVD on all correspondences, or Open3D RANSAC on them (paper Table 1)."""
+    if estimation == "svd":
+        return weighted_procrustes(torch.from_numpy(src), torch.from_numpy(ref),
+                                   torch.from_numpy(scores)).numpy()
+    o3d.utility.random.seed(seed)
+    src_pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src))
+    ref_pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ref))
+    pairs = o3d.utility.Vector2iVector(np.repeat(np.arange(len(src))[:, None], 2, 1).astype(np.int32))
+    result = reg.registration_ransac_based_on_correspondence(
+        src_pcd, ref_pcd, pairs, distance, reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(distance)],
+        reg.RANSACConvergenceCriteria(50000, 0.999))
+    return np.asarray(result.transformation)
+
+
+def _legacy(cloud, name: str) -> o3d.geometry.PointCloud:
+    if isinstance(cloud, o3d.geometry.PointCloud):
+        return cloud
+    points = as_points(cloud, name)
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[np.isfinite(points).all(1)]))
+
+
+def evaluate(source, target, transformation: np.ndarray, max_correspondence_distance: float
+             ) -> reg.RegistrationResult:
+    """Open3D's `evaluate_registration` (fitness, inlier_rmse, correspondence_set) for a transform."""
+    result = reg.evaluate_registration(_legacy(source, "source"), _legacy(target, "target"),
+                                       max_correspondence_distance, np.asarray(transformation))
+    result.transformation = np.asarray(transformation, dtype=np.float64)
+    return result
+
+
+def get_information_matrix(source, target, transformation: np.ndarray,
+                           max_correspondence_distance: float) -> np.ndarray:
+    """6x6 information matrix of a pairwise edge, Open3D's
+    `get_information_matrix_from_point_clouds` semantics (for pose graphs)."""
+    return np.asarray(reg.get_information_matrix_from_point_clouds(
+        _legacy(source, "source"), _legacy(target, "target"), max_correspondence_distance,
+        np.asarray(transformation)))
+
+
+def load_model(weights=None, config: str | GeoTransformerConfig = "3dmatch", device: str = "cpu",
+               neighbor_limits: list[int] | None = None) -> GeoTransformerRegistration:
+    """Build a GeoTransformer and load weights (path or state_dict; None: the bundled weights).
+
+    Project checkpoints carry their own config and neighbour limits; released reference
+    checkpoints need the matching `config` name. Loads with strict key and shape checking.
+    """
+    if weights is None:
+        if not DEFAULT_WEIGHTS.is_file():
+            raise ValueError("no bundled weights are installed yet: pass weights=PATH to a "
+                             "GeoTransformer checkpoint (e.g. the released geotransformer-3dmatch.pth.tar "
+                             "with config='3dmatch') or one trained with `o3d-geotr train`")
+        weights = DEFAULT_WEIGHTS
+    checkpoint = read_checkpoint(weights)
+    saved = checkpoint.get("config")
+    cfg = config_from_dict(saved) if isinstance(saved, dict) else get_config(config)
+    try:
+        torch_device = torch.device(device)
+    except RuntimeError as err:
+        raise ValueError(f"unknown device {device!r}: {err}") from None
+    if torch_device.type == "cuda" and not torch.cuda.is_available():
+        raise ValueError("device='cuda' asked for, but torch sees no CUDA GPU; use device='cpu'")
+    model = GeoTransformer(cfg)
+    check_state_dict(model, checkpoint["model"], cfg.name)
+    model.load_state_dict(checkpoint["model"], strict=True)
+    limits = neighbor_limits or checkpoint.get("neighbor_limits") or cfg.neighbor_limits
+    return GeoTransformerRegistration(model.to(torch_device), limits)
+
+
+def registration_geotransformer(source, target, model: GeoTransformerRegistration | None = None,
+                                voxel_size: float | None = 0.025,
+                                max_correspondence_distance: float | None = None,
+                                **kwargs) -> reg.RegistrationResult:
+    """Drop-in for Open3D's global registration: `RegistrationResult` mapping source -> target.
+
+    voxel_size: input voxelisation in metres (None: use the points as given, already voxelised).
+    Other keyword arguments go to `GeoTransformerRegistration.match` (scale, max_points,
+    estimation, seed).
+    """
+    model = model if model is not None else default_model()
+    return model.register(source, target, voxel_size=voxel_size,
+                          max_correspondence_distance=max_correspondence_distance, **kwargs)
+
+
+_DEFAULT: GeoTransformerRegistration | None = None
+
+
+def default_model() -> GeoTransformerRegistration:
+    """The bundled model, loaded once per process."""
+    global _DEFAULT
+    if _DEFAULT is None:
+        _DEFAULT = load_model()
+    return _DEFAULT
