@@ -18,6 +18,9 @@ from torch import nn
 
 # Table step in sinusoid-argument units (distance / sigma_d, angle / sigma_a).
 TABLE_STEP = 1.0 / 1024
+# Largest interpolation table; beyond it (clouds far larger than the model's scale) the
+# distance term is evaluated directly.
+MAX_TABLE_ENTRIES = 2 ** 16
 # Rows (i) of the N x N embedding built at once by the tabulated path.
 EMBEDDING_CHUNK_ROWS = 16
 
@@ -125,8 +128,12 @@ class GeometricStructureEmbedding(nn.Module):
         (rows, N, d_t) block; callers keep or recompute blocks as memory allows.
         """
         dist, knn = self._indices(points)
-        d_table = ProjectedSinusoidTable(self.embedding, self.proj_d,
-                                         float(dist.max()) / self.sigma_d if dist.numel() else 0.0)
+        d_max = float(dist.max()) / self.sigma_d if dist.numel() else 0.0
+        if d_max / TABLE_STEP < MAX_TABLE_ENTRIES:
+            d_table = ProjectedSinusoidTable(self.embedding, self.proj_d, d_max)
+        else:
+            def d_table(x: torch.Tensor) -> torch.Tensor:
+                return self.proj_d(self.embedding(x))
         a_table = ProjectedSinusoidTable(self.embedding, self.proj_a, 180.0 / self.sigma_a)
 
         def make_rows(rows: slice) -> torch.Tensor:

@@ -1,0 +1,166 @@
+"""Every fast path equals the straightforward formulation on random inputs (stated tolerances)."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from o3d_geotr.matching import patches
+from o3d_geotr.matching.optimal_transport import LearnableLogOptimalTransport, log_sinkhorn, scaling_sinkhorn
+from o3d_geotr.nn import attention, embedding, kpconv
+from o3d_geotr.nn.embedding import GeometricStructureEmbedding, pairwise_sq_distances
+from o3d_geotr.nn.transformer import GeometricTransformer
+from o3d_geotr.registration.lgr import local_hypotheses
+from o3d_geotr.registration.procrustes import weighted_procrustes
+
+TOL = 1e-5
+
+
+def randomise(module: torch.nn.Module, seed: int) -> None:
+    gen = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.copy_(torch.randn(p.shape, generator=gen) / max(p.shape[-1], 1) ** 0.5)
+
+
+def cloud(n: int, seed: int, extent: float = 2.0) -> torch.Tensor:
+    return torch.from_numpy(np.random.default_rng(seed).uniform(0, extent, (n, 3)).astype(np.float32))
+
+
+def relative(a: torch.Tensor, b: torch.Tensor) -> float:
+    return float((a - b).abs().max() / b.abs().max())
+
+
+@pytest.mark.parametrize("reduction,distance_table", [("max", True), ("mean", True), ("max", False)])
+def test_tabulated_embedding_equals_direct(monkeypatch, reduction, distance_table):
+    if not distance_table:   # clouds too large for a distance table take the direct term
+        monkeypatch.setattr(embedding, "MAX_TABLE_ENTRIES", 0)
+    emb = GeometricStructureEmbedding(64, sigma_d=0.2, sigma_a=15, angle_k=3, reduction_a=reduction)
+    randomise(emb, 0)
+    points = cloud(70, 1, extent=4.0)
+    with torch.no_grad():
+        direct = emb(points)
+        _, _, make_rows = emb.tabulated(points)
+        tabulated = torch.cat([make_rows(slice(s, s + 16)) for s in range(0, len(points), 16)])
+    assert relative(tabulated, direct) < TOL
+
+
+@pytest.mark.parametrize("lite", [False, True])
+def test_transformer_fast_path_equals_paper_formulation(lite):
+    model = GeometricTransformer(48, 32, 64, 4, ["self", "cross", "self", "cross"], 0.2, 15.0, 3, lite=lite)
+    randomise(model, 2)
+    ref, src = cloud(40, 3), cloud(33, 4)
+    gen = torch.Generator().manual_seed(5)
+    ref_f, src_f = torch.randn(40, 48, generator=gen), torch.randn(33, 48, generator=gen)
+    with torch.no_grad():
+        fast = model(ref, src, ref_f, src_f, tabulated=True)
+        slow = model(ref, src, ref_f, src_f, tabulated=False)
+    for a, b in zip(fast, slow):
+        assert relative(a, b) < TOL
+
+
+def test_embedding_rebuilt_per_layer_when_over_memory_budget(monkeypatch):
+    model = GeometricTransformer(16, 16, 32, 2, ["self", "cross", "self"], 0.2, 15.0, 3)
+    randomise(model, 6)
+    ref, src, feats = cloud(30, 7), cloud(25, 8), torch.randn(55, 16, generator=torch.Generator().manual_seed(9))
+    with torch.no_grad():
+        cached = model(ref, src, feats[:30], feats[30:])
+        monkeypatch.setattr(attention, "EMBEDDING_CACHE_BYTES", 0)
+        rebuilt = model(ref, src, feats[:30], feats[30:])
+    for a, b in zip(cached, rebuilt):
+        assert torch.equal(a, b)
+
+
+def random_ot_inputs(seed: int, scale: float = 3.0):
+    gen = torch.Generator().manual_seed(seed)
+    scores = torch.randn(6, 20, 17, generator=gen) * scale
+    row_masks = torch.rand(6, 20, generator=gen) > 0.3
+    col_masks = torch.rand(6, 17, generator=gen) > 0.3
+    row_masks[:, 0] = col_masks[:, 0] = True
+    return scores, row_masks, col_masks
+
+
+def test_scaling_sinkhorn_equals_log_domain():
+    ot = LearnableLogOptimalTransport(100)
+    scores, rows, cols = random_ot_inputs(10)
+    with torch.no_grad():
+        fast = ot(scores, rows, cols)
+        ot.fast = False
+        slow = ot(scores, rows, cols)
+    valid = slow > -1e11
+    assert torch.equal(fast > -1e11, valid)
+    assert float((fast[valid] - slow[valid]).abs().max()) < 1e-4  # log-probabilities, float32 level
+    assert torch.equal(fast[~valid], slow[~valid])
+
+
+def test_scaling_sinkhorn_falls_back_when_the_kernel_underflows():
+    scores, rows, cols = random_ot_inputs(11, scale=400.0)   # exp range beyond float64
+    padded = torch.nn.functional.pad(scores, (0, 1, 0, 1))
+    log_mu = torch.full((6, 21), -np.log(37.0))
+    log_nu = torch.full((6, 18), -np.log(37.0))
+    out = scaling_sinkhorn(padded, log_mu, log_nu, 50)
+    assert torch.allclose(out, log_sinkhorn(padded, log_mu, log_nu, 50), atol=1e-3)
+
+
+def reference_kpconv(conv: kpconv.KPConv, s_feats, q_points, s_points, neighbors) -> torch.Tensor:
+    """The reference KPConv forward, verbatim in structure."""
+    s_points = torch.cat((s_points, torch.zeros_like(s_points[:1, :]) + 1e6), 0)
+    nb = s_points[neighbors, :] - q_points.unsqueeze(1)
+    diff = nb.unsqueeze(2) - conv.kernel_points
+    weights = torch.clamp(1 - torch.sqrt(torch.sum(diff ** 2, dim=3)) / conv.sigma, min=0.0).transpose(1, 2)
+    padded = torch.cat((s_feats, torch.zeros_like(s_feats[:1, :])), 0)
+    nf = padded[neighbors]
+    out = torch.sum(torch.matmul(torch.matmul(weights, nf).permute(1, 0, 2), conv.weights), dim=0)
+    num = torch.clamp(torch.sum(torch.gt(torch.sum(nf, dim=-1), 0.0), dim=-1), min=1)
+    return out / num.unsqueeze(1) + conv.bias
+
+
+def test_chunked_kpconv_equals_reference_formula(monkeypatch):
+    conv = kpconv.KPConv(8, 12, 15, radius=0.3, sigma=0.25)
+    randomise(conv, 12)
+    with torch.no_grad():
+        conv.kernel_points.copy_(torch.randn(15, 3, generator=torch.Generator().manual_seed(13)) * 0.2)
+    s_points, q_points = cloud(300, 14, 1.0), cloud(120, 15, 1.0)
+    feats = torch.randn(300, 8, generator=torch.Generator().manual_seed(16))
+    d2 = pairwise_sq_distances(q_points, s_points)
+    neighbors = torch.where(d2 < 0.09, torch.argsort(d2, dim=1), 300)[:, :20]
+    monkeypatch.setattr(kpconv, "KPCONV_CHUNK_ROWS", 37)
+    with torch.no_grad():
+        assert relative(conv(feats, q_points, s_points, neighbors),
+                        reference_kpconv(conv, feats, q_points, s_points, neighbors)) < TOL
+
+
+def reference_partition(points, nodes, k):
+    sq = pairwise_sq_distances(points, nodes)
+    p2n = sq.min(dim=1)[1]
+    masks = torch.zeros(len(nodes), dtype=torch.bool)
+    masks.index_fill_(0, p2n, True)
+    match = torch.zeros_like(sq, dtype=torch.bool)
+    match[torch.arange(len(points)), p2n] = True
+    sq.masked_fill_(~match, 1e12)
+    knn = sq.topk(k=k, dim=0, largest=False)[1].T.contiguous()
+    knn_masks = torch.eq(p2n[knn], torch.arange(len(nodes)).unsqueeze(1))
+    knn.masked_fill_(~knn_masks, len(points))
+    return p2n, masks, knn, knn_masks
+
+
+def test_chunked_partition_equals_dense_reference(monkeypatch):
+    points, nodes = cloud(900, 17), cloud(40, 18)
+    nodes[-1] += 50.0                                   # a node no point is nearest to
+    monkeypatch.setattr(patches, "PARTITION_CHUNK_ROWS", 128)
+    ours = patches.point_to_node_partition(points, nodes, 16)
+    theirs = reference_partition(points, nodes, 16)
+    for a, b in zip(ours, theirs):
+        assert torch.equal(a, b)
+    assert not ours[1][-1]
+
+
+def test_vectorised_local_hypotheses_equal_per_patch_svd():
+    gen = torch.Generator().manual_seed(19)
+    patch_of = torch.sort(torch.randint(0, 12, (200,), generator=gen))[0]
+    ref, src = torch.randn(200, 3, generator=gen), torch.randn(200, 3, generator=gen)
+    scores = torch.rand(200, generator=gen)
+    ours = local_hypotheses(ref, src, scores, patch_of, 12, threshold=3)
+    expected = [weighted_procrustes(src[patch_of == p], ref[patch_of == p], scores[patch_of == p])
+                for p in range(12) if int((patch_of == p).sum()) >= 3]
+    assert torch.allclose(ours, torch.stack(expected), atol=1e-5)
