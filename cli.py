@@ -5,6 +5,7 @@ import click
 
 from pipelines.evaluation.cli import evaluate
 from pipelines.reconstruction.cli import reconstruct_command
+from pipelines.synthetic.cli import synth
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -14,6 +15,7 @@ def main() -> None:
 
 main.add_command(reconstruct_command)
 main.add_command(evaluate)
+main.add_command(synth)
 
 if __name__ == "__main__":
     main()

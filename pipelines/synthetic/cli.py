@@ -1,0 +1,45 @@
+"""`o3d-geotr synth`: synthetic RGB-D scans of procedural indoor scenes with ground truth."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from .config import SynthConfig
+from .generate import MATCH_DIR, LOMATCH_DIR, generate_dataset
+
+
+@click.command("synth")
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--scenes", type=int, default=1, show_default=True, help="Number of scenes.")
+@click.option("--seed", type=int, default=0, show_default=True,
+              help="Random seed; same seed and options give the same files.")
+@click.option("--frames", type=int, default=SynthConfig.frames, show_default=True,
+              help="RGB-D frames per scene (30 Hz).")
+@click.option("--frames-per-fragment", type=int, default=SynthConfig.frames_per_fragment,
+              show_default=True, help="Consecutive frames fused into one fragment.")
+@click.option("--noise/--no-noise", default=True, show_default=True,
+              help="Sensor-like depth and colour noise (Augmented ICL-NUIM style).")
+@click.option("--overwrite", is_flag=True, help="Replace the output of an earlier run in OUT.")
+@click.option("--resume", is_flag=True,
+              help="Continue an interrupted run in OUT with the same options.")
+def synth(out: Path, scenes: int, seed: int, frames: int, frames_per_fragment: int,
+          noise: bool, overwrite: bool, resume: bool) -> None:
+    """Render procedural indoor scenes as RGB-D sequences and 3DMatch-style fragments into OUT.
+
+    Per scene: OUT/<scene>/{color,depth}/NNNNNN.png, camera_intrinsic.json, trajectory.log
+    (ground truth), mesh.ply, fragments/cloud_bin_<i>.ply with gt.log, gt.info and
+    gt_overlap.log; pairs split into OUT/3DMatch/<scene> (overlap > 30%) and
+    OUT/3DLoMatch/<scene> (10-30%).
+    """
+    try:
+        config = SynthConfig(frames=frames, frames_per_fragment=frames_per_fragment,
+                             noise=noise)
+        results = generate_dataset(out, scenes=scenes, seed=seed, config=config,
+                                   overwrite=overwrite, resume=resume, progress=True)
+    except ValueError as error:
+        raise click.UsageError(str(error)) from None
+    for result in results:
+        click.echo(f"{result.path}: {result.layout}, {result.num_fragments} fragments, "
+                   f"{result.pairs_3dmatch} {MATCH_DIR} pairs, "
+                   f"{result.pairs_3dlomatch} {LOMATCH_DIR} pairs")

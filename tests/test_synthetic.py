@@ -1,0 +1,330 @@
+"""Synthetic RGB-D generator: ground truth is right, files are readable, runs are reproducible.
+
+Scenes here are small (160x120 images, few frames) so that the module runs in well under a
+minute; the generator code paths are the same as at 640x480.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+import pytest
+from click.testing import CliRunner
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from cli import main
+from pipelines.io_formats import (read_camera_poses_log, read_gt_info, read_gt_log,
+                                  read_overlap_log)
+from pipelines.synthetic import (Renderer, SynthConfig, build_scene, generate_dataset,
+                                 generate_scene, make_trajectory)
+from pipelines.synthetic.fragments import information_matrix
+from pipelines.synthetic.layout import CELL, LAYOUT_KINDS
+from pipelines.synthetic.trajectory import obstacle_mask
+
+SMALL = dict(width=160, height=120, frames=60, frames_per_fragment=15)
+
+
+def _hashes(folder: Path) -> dict[str, str]:
+    return {str(p.relative_to(folder)): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.fixture(scope="module")
+def clean_scene(tmp_path_factory) -> Path:
+    """Noise-free scene: exact depth, fragments fused from exact depth."""
+    folder = tmp_path_factory.mktemp("clean") / "scene"
+    generate_scene(folder, seed=11, config=SynthConfig(noise=False, **SMALL), index=0)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def noisy_dataset(tmp_path_factory) -> Path:
+    folder = tmp_path_factory.mktemp("noisy") / "out"
+    generate_dataset(folder, scenes=2, seed=5, config=SynthConfig(noise=True, **SMALL))
+    return folder
+
+
+def _point_to_plane(target: o3d.geometry.PointCloud, source: o3d.geometry.PointCloud,
+                    transform: np.ndarray, radius: float = 0.0375) -> np.ndarray:
+    """|distance| of transformed source points to the tangent planes of their target match."""
+    points, normals = np.asarray(target.points), np.asarray(target.normals)
+    moved = np.asarray(source.points) @ transform[:3, :3].T + transform[:3, 3]
+    distance, index = cKDTree(points).query(moved)
+    close = distance < radius
+    return np.abs(np.einsum("ij,ij->i", moved[close] - points[index[close]],
+                            normals[index[close]]))
+
+
+def test_fragments_agree_under_ground_truth(clean_scene):
+    fragments = clean_scene / "fragments"
+    transforms = read_gt_log(fragments / "gt.log")
+    assert transforms.num_fragments == 4 and transforms.matrices
+    clouds = {i: o3d.io.read_point_cloud(str(fragments / f"cloud_bin_{i}.ply")) for i in range(4)}
+    for (i, j), transform in transforms.matrices.items():
+        residual = _point_to_plane(clouds[i], clouds[j], transform)
+        assert len(residual) > 500
+        assert np.median(residual) < 0.002 and np.percentile(residual, 95) < 0.01, (i, j)
+    # the check can fail: 2 cm and 1 degree off ground truth is clearly detected
+    (i, j), transform = next(iter(transforms.matrices.items()))
+    angle = np.radians(1.0)
+    wrong = np.array([[np.cos(angle), -np.sin(angle), 0, 0.02],
+                      [np.sin(angle), np.cos(angle), 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]])
+    assert np.percentile(_point_to_plane(clouds[i], clouds[j], wrong @ transform), 95) > 0.01
+
+
+def test_depth_back_projects_onto_the_mesh_with_open3d_readers(clean_scene):
+    mesh = o3d.io.read_triangle_mesh(str(clean_scene / "mesh.ply"))
+    assert len(mesh.triangles) > 500 and mesh.has_vertex_colors()
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.t.geometry.TriangleMesh.from_legacy(mesh))
+    intrinsic = o3d.io.read_pinhole_camera_intrinsic(str(clean_scene / "camera_intrinsic.json"))
+    trajectory = o3d.io.read_pinhole_camera_trajectory(str(clean_scene / "trajectory.log"))
+    assert len(trajectory.parameters) == SMALL["frames"]
+    for k in (0, 29, 59):
+        depth = o3d.io.read_image(str(clean_scene / "depth" / f"{k:06d}.png"))
+        cloud = o3d.geometry.PointCloud.create_from_depth_image(
+            depth, intrinsic, trajectory.parameters[k].extrinsic, depth_scale=1000.0,
+            depth_trunc=1000.0)
+        assert len(cloud.points) > 0.25 * SMALL["width"] * SMALL["height"]  # windows: none
+        distance = scene.compute_distance(
+            o3d.core.Tensor(np.asarray(cloud.points, dtype=np.float32))).numpy()
+        assert distance.max() < 0.0015  # millimetre depth quantisation
+    # and a wrong pose would not: the next frame's pose misplaces the points
+    cloud = o3d.geometry.PointCloud.create_from_depth_image(
+        o3d.io.read_image(str(clean_scene / "depth" / "000000.png")), intrinsic,
+        trajectory.parameters[20].extrinsic, depth_scale=1000.0, depth_trunc=1000.0)
+    assert np.median(scene.compute_distance(
+        o3d.core.Tensor(np.asarray(cloud.points, dtype=np.float32))).numpy()) > 0.01
+
+
+def test_sequence_folder_is_what_open3d_reads(clean_scene):
+    intrinsic = o3d.io.read_pinhole_camera_intrinsic(str(clean_scene / "camera_intrinsic.json"))
+    assert (intrinsic.width, intrinsic.height) == (160, 120)
+    np.testing.assert_allclose(intrinsic.intrinsic_matrix,
+                               [[131.25, 0, 79.5], [0, 131.25, 59.5], [0, 0, 1]])
+    color = o3d.io.read_image(str(clean_scene / "color" / "000000.png"))
+    depth = o3d.io.read_image(str(clean_scene / "depth" / "000059.png"))
+    assert np.asarray(color).shape == (120, 160, 3) and np.asarray(color).dtype == np.uint8
+    assert np.asarray(depth).dtype == np.uint16 and np.asarray(depth).max() > 500
+    assert len(list((clean_scene / "color").glob("*.png"))) == 60
+    poses = read_camera_poses_log(clean_scene / "trajectory.log")
+    heights = poses[:, 2, 3]
+    assert heights.min() >= 0.5 and heights.max() <= 2.0
+    assert np.linalg.norm(np.diff(poses[:, :3, 3], axis=0), axis=1).max() * 30 < 1.0  # m/s
+
+
+def test_pair_files_read_back_by_open3d_and_project_readers(clean_scene):
+    fragments = clean_scene / "fragments"
+    transforms = read_gt_log(fragments / "gt.log")
+    infos = read_gt_info(fragments / "gt.info")
+    overlaps = read_overlap_log(fragments / "gt_overlap.log")
+    assert set(overlaps) == {(i, j) for i in range(4) for j in range(i + 1, 4)}
+    assert list(infos.matrices) == list(transforms.matrices)
+    assert all(overlaps[pair] > 0.1 for pair in transforms.matrices)
+    # Open3D reads gt.log as a trajectory: extrinsic = inverse of each 4x4
+    as_trajectory = o3d.io.read_pinhole_camera_trajectory(str(fragments / "gt.log"))
+    for parameters, transform in zip(as_trajectory.parameters, transforms.matrices.values()):
+        np.testing.assert_allclose(parameters.extrinsic, np.linalg.inv(transform), atol=1e-9)
+    # gt.log agrees with the fragment poses and gt.info with Open3D's information matrix
+    fragment_poses = read_camera_poses_log(fragments / "fragment_poses.log")
+    frame_poses = read_camera_poses_log(clean_scene / "trajectory.log")
+    np.testing.assert_allclose(fragment_poses, frame_poses[::15][:4], atol=1e-9)
+    (i, j), transform = next(iter(transforms.matrices.items()))
+    np.testing.assert_allclose(transform, np.linalg.inv(fragment_poses[i]) @ fragment_poses[j],
+                               atol=1e-9)
+    target = o3d.io.read_point_cloud(str(fragments / f"cloud_bin_{i}.ply"))
+    source = o3d.io.read_point_cloud(str(fragments / f"cloud_bin_{j}.ply"))
+    rotation_first = o3d.pipelines.registration.get_information_matrix_from_point_clouds(
+        source, target, 0.0375, transform)
+    order = [3, 4, 5, 0, 1, 2]
+    np.testing.assert_allclose(infos.matrices[(i, j)], rotation_first[np.ix_(order, order)],
+                               rtol=1e-3)
+    np.testing.assert_allclose(information_matrix(np.zeros((2, 3)))[:3, :3], 2 * np.eye(3))
+
+
+def test_benchmark_split_folders(noisy_dataset):
+    manifest = json.loads((noisy_dataset / "synth_config.json").read_text())
+    assert len(manifest["scenes"]) == 2 and manifest["seed"] == 5
+    for name in manifest["scenes"]:
+        union = read_gt_log(noisy_dataset / name / "fragments" / "gt.log")
+        match = read_gt_log(noisy_dataset / "3DMatch" / name / "gt.log")
+        lomatch = read_gt_log(noisy_dataset / "3DLoMatch" / name / "gt.log")
+        overlaps = read_overlap_log(noisy_dataset / "3DMatch" / name / "gt_overlap.log")
+        assert all(overlaps[p] > 0.3 for p in match.matrices)
+        assert all(0.1 < overlaps[p] <= 0.3 for p in lomatch.matrices)
+        assert set(match.matrices) | set(lomatch.matrices) == set(union.matrices)
+        assert set(read_gt_info(noisy_dataset / "3DLoMatch" / name / "gt.info").matrices) == \
+            set(lomatch.matrices)
+        info = json.loads((noisy_dataset / name / "scene.json").read_text())
+        assert info["pairs_3dmatch"] == len(match.matrices)
+        assert info["pairs_3dlomatch"] == len(lomatch.matrices)
+
+
+def test_noisy_depth_is_noisy_but_close(noisy_dataset, tmp_path):
+    name = json.loads((noisy_dataset / "synth_config.json").read_text())["scenes"][0]
+    clean = tmp_path / "clean"
+    generate_scene(clean, seed=5, config=SynthConfig(noise=False, **SMALL), index=0)
+    exact = np.stack([np.asarray(o3d.io.read_image(str(clean / "depth" / f"{k:06d}.png")))
+                      for k in range(0, 60, 10)]).astype(float) / 1000
+    noisy = np.stack([np.asarray(o3d.io.read_image(
+        str(noisy_dataset / name / "depth" / f"{k:06d}.png"))) for k in range(0, 60, 10)]
+    ).astype(float) / 1000
+    both = (exact > 0) & (noisy > 0)
+    assert 0.005 < 1 - both.sum() / (exact > 0).sum() < 0.3  # some pixels go missing
+    error = np.abs(noisy - exact)[both]
+    relative = error / exact[both]
+    assert np.median(error) > 0.0005 and np.median(relative) < 0.01
+    assert noisy[(noisy > 0) & (exact > 5.0)].size == 0 and noisy[noisy > 0].min() >= 0.4
+    # fragments fused from noisy depth still agree under the ground truth
+    fragments = noisy_dataset / name / "fragments"
+    (i, j), transform = next(iter(read_gt_log(fragments / "gt.log").matrices.items()))
+    residual = _point_to_plane(o3d.io.read_point_cloud(str(fragments / f"cloud_bin_{i}.ply")),
+                               o3d.io.read_point_cloud(str(fragments / f"cloud_bin_{j}.ply")),
+                               transform)
+    assert np.median(residual) < 0.006
+
+
+def test_same_seed_same_bytes_and_resume(noisy_dataset, tmp_path):
+    again = tmp_path / "again"
+    generate_dataset(again, scenes=2, seed=5, config=SynthConfig(noise=True, **SMALL))
+    reference = _hashes(noisy_dataset)
+    assert _hashes(again) == reference and len(reference) > 250
+    # resume regenerates only the missing scene, and the bytes are the same
+    names = json.loads((again / "synth_config.json").read_text())["scenes"]
+    first_info = again / names[0] / "scene.json"
+    stamp = first_info.stat().st_mtime_ns
+    for folder in (again / names[1], again / "3DMatch" / names[1]):
+        for path in sorted(folder.rglob("*"), reverse=True):
+            path.unlink() if path.is_file() else path.rmdir()
+        folder.rmdir()
+    generate_dataset(again, scenes=2, seed=5, config=SynthConfig(noise=True, **SMALL),
+                     resume=True)
+    assert first_info.stat().st_mtime_ns == stamp
+    assert _hashes(again) == reference
+    # a different seed gives a different scene
+    other = tmp_path / "other"
+    generate_scene(other, seed=6, config=SynthConfig(noise=True, **SMALL), index=0)
+    assert _hashes(other)["color/000000.png"] != reference[f"{names[0]}/color/000000.png"]
+
+
+def test_cli_generates_refuses_and_overwrites(tmp_path):
+    runner = CliRunner()
+    out = tmp_path / "out"
+    args = ["synth", str(out), "--frames", "4", "--frames-per-fragment", "2", "--no-noise"]
+    result = runner.invoke(main, args)
+    assert result.exit_code == 0, result.output
+    scene = next(out.glob("synth-000-*"))
+    assert len(list((scene / "depth").glob("*.png"))) == 4
+    assert (out / "3DMatch" / scene.name / "gt.log").is_file()
+    refused = runner.invoke(main, args)
+    assert refused.exit_code == 2 and "not empty" in refused.output and \
+        "--overwrite" in refused.output
+    assert runner.invoke(main, args + ["--resume"]).exit_code == 0
+    other = runner.invoke(main, args[:-1] + ["--noise", "--resume"])
+    assert other.exit_code == 2 and "different config" in other.output
+    assert runner.invoke(main, args + ["--overwrite"]).exit_code == 0
+
+
+@pytest.mark.parametrize("options, message", [
+    (["--frames", "30", "--frames-per-fragment", "50"], "larger than frames"),
+    (["--frames", "0"], "frames must be a positive integer"),
+    (["--frames-per-fragment", "-1"], "frames_per_fragment must be a positive integer"),
+    (["--scenes", "0"], "scenes must be a positive integer"),
+    (["--seed", "-3"], "seed must be a non-negative integer"),
+    (["--overwrite", "--resume"], "not both"),
+])
+def test_cli_rejects_impossible_options(tmp_path, options, message):
+    result = CliRunner().invoke(main, ["synth", str(tmp_path / "out")] + options)
+    assert result.exit_code == 2 and message in result.output
+    assert "Traceback" not in result.output and not (tmp_path / "out").exists()
+
+
+def test_api_rejects_bad_input(tmp_path):
+    with pytest.raises(ValueError, match="larger than frames"):
+        SynthConfig(frames=10, frames_per_fragment=11)
+    with pytest.raises(ValueError, match="width must be a positive integer"):
+        SynthConfig(width=0)
+    with pytest.raises(ValueError, match="depth_min"):
+        SynthConfig(depth_min=6.0)
+    (tmp_path / "keep.txt").write_text("user data")
+    with pytest.raises(ValueError, match="not empty"):
+        generate_scene(tmp_path, seed=0, config=SynthConfig(**SMALL))
+    with pytest.raises(ValueError, match="cannot resume"):
+        generate_dataset(tmp_path, resume=True, config=SynthConfig(**SMALL))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["keep.txt"]
+
+
+def _overlaps(a, b, eps: float = 1e-6) -> bool:
+    """Axis-aligned boxes (mins..., maxs...) share volume."""
+    return all(a[k] < b[k + len(a) // 2] - eps and b[k] < a[k + len(a) // 2] - eps
+               for k in range(len(a) // 2))
+
+
+def _corners(placed) -> np.ndarray:
+    w, d, _ = placed.item.size
+    return placed.to_world([[-w / 2, -d / 2, 0], [w / 2, -d / 2, 0], [w / 2, d / 2, 0],
+                            [-w / 2, d / 2, 0]])[:, :2]
+
+
+def _solids_overlap(a, b, eps: float = 1e-6) -> bool:
+    """Rotated boxes of two placed items share volume (separating axis test)."""
+    za, zb = (a.position[2], a.position[2] + a.item.size[2]), \
+        (b.position[2], b.position[2] + b.item.size[2])
+    if za[1] <= zb[0] + eps or zb[1] <= za[0] + eps:
+        return False
+    ca, cb = _corners(a), _corners(b)
+    for corners in (ca, cb):
+        for edge in np.diff(np.vstack([corners, corners[:1]]), axis=0):
+            axis = np.array([-edge[1], edge[0]])
+            pa, pb = ca @ axis, cb @ axis
+            if pa.max() <= pb.min() + eps or pb.max() <= pa.min() + eps:
+                return False
+    return True
+
+
+def _stands_on(item, parent, eps: float = 1e-6) -> bool:
+    """The item's footprint lies inside the parent's (in the parent's frame)."""
+    w, d, _ = parent.item.size
+    local = (np.column_stack([_corners(item), np.zeros(4)]) - parent.position) @ \
+        np.array([[np.cos(parent.yaw), -np.sin(parent.yaw), 0],
+                  [np.sin(parent.yaw), np.cos(parent.yaw), 0], [0, 0, 1]])
+    return bool((np.abs(local[:, 0]) <= w / 2 + eps).all() and
+                (np.abs(local[:, 1]) <= d / 2 + eps).all() and
+                parent.position[2] < item.position[2] <= parent.position[2] +
+                parent.item.size[2] + eps)
+
+
+@pytest.mark.parametrize("kind", LAYOUT_KINDS)
+def test_layouts_keep_objects_apart_and_the_camera_clear(kind):
+    for seed in range(3):
+        scene = build_scene(np.random.default_rng(seed), kind)
+        floor = [p for p in scene.items if p.position[2] == 0]
+        raised = [p for p in scene.items if p.position[2] > 0]
+        assert len(floor) >= 2 or kind == "corridor"
+        feet = [p.footprint() for p in floor]
+        assert not any(_overlaps(feet[a], feet[b])
+                       for a in range(len(feet)) for b in range(a + 1, len(feet)))
+        assert not any(_solids_overlap(raised[a], raised[b])
+                       for a in range(len(raised)) for b in range(a + 1, len(raised)))
+        for item in raised:  # each object stands on one piece of furniture, under the ceiling
+            assert item.position[2] + item.item.size[2] <= scene.plan.height
+            assert any(_stands_on(item, parent) for parent in scene.items)
+        blocked = obstacle_mask(scene)
+        for x0, y0, x1, y1 in feet:  # furniture stands inside the rooms, off the walls
+            i0, j0 = scene.grid.to_cell([x0, y0]) + 1
+            i1, j1 = scene.grid.to_cell([x1, y1]) - 1
+            assert (scene.grid.labels[i0:i1 + 1, j0:j1 + 1] >= 0).all()
+        if kind in ("multi_room", "corridor"):
+            assert any(o.kind == "door" for w in scene.plan.walls for o in w.openings)
+        renderer = Renderer(scene.mesh, scene.light, np.eye(3), 4, 3)
+        poses = make_trajectory(scene, renderer, 300, 30.0, np.random.default_rng(seed))
+        clearance = ndimage.distance_transform_edt(~blocked) * CELL
+        cells = scene.grid.to_cell(poses[:, :2, 3])
+        assert clearance[cells[:, 0], cells[:, 1]].min() >= 0.2
+        assert 0.5 <= poses[:, 2, 3].min() and poses[:, 2, 3].max() <= 2.0
+        np.testing.assert_allclose(poses[:, :3, :3] @ poses[:, :3, :3].transpose(0, 2, 1),
+                                   np.broadcast_to(np.eye(3), (300, 3, 3)), atol=1e-9)
