@@ -164,3 +164,34 @@ def test_vectorised_local_hypotheses_equal_per_patch_svd():
     expected = [weighted_procrustes(src[patch_of == p], ref[patch_of == p], scores[patch_of == p])
                 for p in range(12) if int((patch_of == p).sum()) >= 3]
     assert torch.allclose(ours, torch.stack(expected), atol=1e-5)
+
+
+@pytest.mark.parametrize("block_type", ["unary", "last"])
+def test_decoder_linear_before_upsampling_equals_concat_first(block_type):
+    from o3d_geotr.nn.blocks import LastUnaryBlock, UnaryBlock, nearest_upsample
+    block = UnaryBlock(96, 32, 8) if block_type == "unary" else LastUnaryBlock(96, 32)
+    randomise(block, 20)
+    gen = torch.Generator().manual_seed(21)
+    coarse, skip = torch.randn(50, 64, generator=gen), torch.randn(200, 32, generator=gen)
+    up = torch.randint(0, 51, (200, 3), generator=gen)           # 50 = pad row
+    with torch.no_grad():
+        fast = block.forward_upsampled(coarse, up, skip)
+        slow = block(torch.cat([nearest_upsample(coarse, up), skip], dim=1))
+    assert relative(fast, slow) < TOL
+
+
+def test_influence_cache_reuses_only_identical_kernels():
+    points = cloud(200, 22, 1.0)
+    d2 = pairwise_sq_distances(points, points)
+    neighbors = torch.argsort(d2, dim=1)[:, :12]
+    feats = torch.rand(200, 4, generator=torch.Generator().manual_seed(23))
+    convs = [kpconv.KPConv(4, 6, 15, 0.3, 0.25) for _ in range(3)]
+    for i, conv in enumerate(convs):
+        randomise(conv, 24)
+        with torch.no_grad():
+            conv.kernel_points.copy_(torch.randn(15, 3, generator=torch.Generator().manual_seed(25 + (i == 2))) * 0.2)
+    cache = kpconv.InfluenceCache()
+    with torch.no_grad():
+        for conv in convs:
+            assert torch.equal(conv(feats, points, points, neighbors, cache), conv(feats, points, points, neighbors))
+    assert len(cache.entries) == 2

@@ -4,7 +4,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .blocks import ConvBlock, LastUnaryBlock, ResidualBlock, UnaryBlock, nearest_upsample
+from .blocks import ConvBlock, LastUnaryBlock, ResidualBlock, UnaryBlock, upsample_concat_linear
+from .kpconv import InfluenceCache
 
 
 class KPConvFPN(nn.Module):
@@ -39,17 +40,18 @@ class KPConvFPN(nn.Module):
                 subsampling: list[torch.Tensor], upsampling: list[torch.Tensor]
                 ) -> tuple[torch.Tensor, torch.Tensor]:
         """Returns (coarse features at the last stage, fine features at the last decoder)."""
-        x = self.encoder1_1(feats, points[0], points[0], neighbors[0])
-        x = self.encoder1_2(x, points[0], points[0], neighbors[0])
+        cache = InfluenceCache()
+        x = self.encoder1_1(feats, points[0], points[0], neighbors[0], cache)
+        x = self.encoder1_2(x, points[0], points[0], neighbors[0], cache)
         skips = [x]
         for stage in range(2, self.num_stages + 1):
             i = stage - 1
-            x = getattr(self, f"encoder{stage}_1")(x, points[i], points[i - 1], subsampling[i - 1])
-            x = getattr(self, f"encoder{stage}_2")(x, points[i], points[i], neighbors[i])
-            x = getattr(self, f"encoder{stage}_3")(x, points[i], points[i], neighbors[i])
+            x = getattr(self, f"encoder{stage}_1")(x, points[i], points[i - 1], subsampling[i - 1], cache)
+            x = getattr(self, f"encoder{stage}_2")(x, points[i], points[i], neighbors[i], cache)
+            x = getattr(self, f"encoder{stage}_3")(x, points[i], points[i], neighbors[i], cache)
             skips.append(x)
         coarse = latent = x
         for stage in range(self.num_stages - 1, self.last_decoder_stage - 1, -1):
-            latent = nearest_upsample(latent, upsampling[stage - 1])
-            latent = getattr(self, f"decoder{stage}")(torch.cat([latent, skips[stage - 1]], dim=1))
+            latent = getattr(self, f"decoder{stage}").forward_upsampled(
+                latent, upsampling[stage - 1], skips[stage - 1])
         return coarse, latent

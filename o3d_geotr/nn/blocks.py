@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .kpconv import KPConv, gather_rows
+from .kpconv import InfluenceCache, KPConv, gather_rows
 
 
 class GroupNorm(nn.Module):
@@ -27,9 +27,28 @@ class UnaryBlock(nn.Module):
         self.norm = GroupNorm(group_norm, out_channels)
         self.has_relu = has_relu
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = self.norm(self.mlp(x))
+    def _finish(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.norm(x)
         return nn.functional.leaky_relu(x, 0.1) if self.has_relu else x
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self._finish(self.mlp(x))
+
+    def forward_upsampled(self, coarse, upsample_indices, skip) -> torch.Tensor:
+        """Decoder use: forward(cat[nearest_upsample(coarse), skip])."""
+        return self._finish(upsample_concat_linear(self.mlp, coarse, upsample_indices, skip))
+
+
+def upsample_concat_linear(linear: nn.Linear, coarse: torch.Tensor, upsample_indices: torch.Tensor,
+                           skip: torch.Tensor) -> torch.Tensor:
+    """linear(cat[nearest_upsample(coarse), skip]) computed as upsample(W_c coarse) + W_s skip + b.
+
+    Nearest upsampling is a row gather, so the coarse half of the product is done once per
+    coarse point instead of once per fine point: the same values for ~1/4 of the flops.
+    """
+    split = coarse.shape[1]
+    coarse_part = nearest_upsample(coarse @ linear.weight[:, :split].T, upsample_indices)
+    return torch.addmm(linear.bias, skip, linear.weight[:, split:].T) + coarse_part
 
 
 class LastUnaryBlock(nn.Module):
@@ -42,6 +61,10 @@ class LastUnaryBlock(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.mlp(x)
 
+    def forward_upsampled(self, coarse, upsample_indices, skip) -> torch.Tensor:
+        """Decoder use: forward(cat[nearest_upsample(coarse), skip])."""
+        return upsample_concat_linear(self.mlp, coarse, upsample_indices, skip)
+
 
 class ConvBlock(nn.Module):
     """KPConv -> GroupNorm -> LeakyReLU(0.1)."""
@@ -52,8 +75,9 @@ class ConvBlock(nn.Module):
         self.KPConv = KPConv(in_channels, out_channels, kernel_size, radius, sigma)
         self.norm = GroupNorm(group_norm, out_channels)
 
-    def forward(self, s_feats, q_points, s_points, neighbor_indices) -> torch.Tensor:
-        x = self.KPConv(s_feats, q_points, s_points, neighbor_indices)
+    def forward(self, s_feats, q_points, s_points, neighbor_indices,
+                cache: InfluenceCache | None = None) -> torch.Tensor:
+        x = self.KPConv(s_feats, q_points, s_points, neighbor_indices, cache)
         return nn.functional.leaky_relu(self.norm(x), 0.1)
 
 
@@ -82,9 +106,10 @@ class ResidualBlock(nn.Module):
         self.unary_shortcut = (UnaryBlock(in_channels, out_channels, group_norm, has_relu=False)
                                if in_channels != out_channels else nn.Identity())
 
-    def forward(self, s_feats, q_points, s_points, neighbor_indices) -> torch.Tensor:
+    def forward(self, s_feats, q_points, s_points, neighbor_indices,
+                cache: InfluenceCache | None = None) -> torch.Tensor:
         x = self.unary1(s_feats)
-        x = self.KPConv(x, q_points, s_points, neighbor_indices)
+        x = self.KPConv(x, q_points, s_points, neighbor_indices, cache)
         x = self.unary2(nn.functional.leaky_relu(self.norm_conv(x), 0.1))
         shortcut = maxpool(s_feats, neighbor_indices) if self.strided else s_feats
         return nn.functional.leaky_relu(x + self.unary_shortcut(shortcut), 0.1)

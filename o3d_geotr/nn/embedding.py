@@ -64,7 +64,7 @@ def triplet_angles(points: torch.Tensor, anchors: slice, knn_indices: torch.Tens
 
 class ProjectedSinusoidTable:
     """f(x) = proj(sinusoid(x)) sampled at x = 0, h, 2h, ...; evaluated by linear interpolation
-    as value[i] + frac * delta[i] (two row gathers and one multiply-add per lookup)."""
+    as value[i] + frac * delta[i] (one row gather and one multiply-add per lookup)."""
 
     def __init__(self, sinusoid: SinusoidalPositionalEmbedding, proj: nn.Linear, x_max: float,
                  step: float = TABLE_STEP):
@@ -75,17 +75,16 @@ class ProjectedSinusoidTable:
         omegas = grid.unsqueeze(1) * sinusoid.div_term.double().unsqueeze(0)
         emb = torch.stack([torch.sin(omegas), torch.cos(omegas)], dim=2).reshape(count, -1)
         values = emb @ proj.weight.double().T + proj.bias.double()
-        self.values = values[:-1].to(proj.weight.dtype)
-        self.deltas = (values[1:] - values[:-1]).to(proj.weight.dtype)
+        # Row i holds (f(x_i), f(x_{i+1}) - f(x_i)): one gather per lookup.
+        self.table = torch.stack([values[:-1], values[1:] - values[:-1]], dim=1).to(proj.weight.dtype)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         """f at every entry of x: shape x.shape + (d,)."""
         position = (x / self.step).reshape(-1)
-        index = position.floor().clamp(0, len(self.values) - 1)
+        index = position.floor().clamp(0, len(self.table) - 1)
         frac = (position - index).unsqueeze(1)
-        index = index.long()
-        out = torch.index_select(self.values, 0, index) + frac * torch.index_select(self.deltas, 0, index)
-        return out.reshape(*x.shape, -1)
+        rows = torch.index_select(self.table, 0, index.long())
+        return torch.addcmul(rows[:, 0], frac, rows[:, 1]).reshape(*x.shape, -1)
 
 
 class GeometricStructureEmbedding(nn.Module):

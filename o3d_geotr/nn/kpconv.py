@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-# Rows of the query table processed at once: bounds the (rows, H, K) influence tensor.
+# Rows of the query table processed at once: bounds the gathered (rows, H, C) features.
 KPCONV_CHUNK_ROWS = 4096
 
 
@@ -18,12 +18,33 @@ def gather_rows(feats: torch.Tensor, indices: torch.Tensor) -> torch.Tensor:
 
 def kernel_influences(q_points: torch.Tensor, s_points: torch.Tensor, neighbor_indices: torch.Tensor,
                       kernel_points: torch.Tensor, sigma: float) -> torch.Tensor:
-    """(M, K, H) linear influence of each neighbour on each kernel point (pads get 0)."""
+    """(M, H, K) linear influence max(0, 1 - |p_h - q - x_k| / sigma) (pads get 0).
+
+    |o - x|^2 is expanded as |o|^2 - 2 o.x + |x|^2: one (M*H, 3) x (3, K) product instead of
+    an (M, H, K, 3) difference tensor.
+    """
     padded = torch.cat([s_points, s_points.new_full((1, 3), 1e6)], dim=0)
-    offsets = padded[neighbor_indices] - q_points.unsqueeze(1)           # (M, H, 3)
-    differences = offsets.unsqueeze(2) - kernel_points                    # (M, H, K, 3)
-    distances = torch.sqrt(torch.sum(differences ** 2, dim=3))           # (M, H, K)
-    return torch.clamp(1.0 - distances / sigma, min=0.0).transpose(1, 2)
+    offsets = padded[neighbor_indices] - q_points.unsqueeze(1)                  # (M, H, 3)
+    sq = torch.matmul(offsets, kernel_points.T).mul_(-2.0)
+    sq += (offsets * offsets).sum(dim=2, keepdim=True)
+    sq += (kernel_points * kernel_points).sum(dim=1)
+    return sq.clamp_(min=0.0).sqrt_().mul_(-1.0 / sigma).add_(1.0).clamp_(min=0.0)
+
+
+class InfluenceCache:
+    """Kernel influences shared by the convolutions of one forward pass that see the same
+    neighbourhoods, kernel points and sigma (e.g. the two convs of each stage)."""
+
+    def __init__(self):
+        self.entries: list[tuple] = []
+
+    def get(self, q_points, s_points, neighbor_indices, kernel_points, sigma) -> torch.Tensor:
+        for neighbors, kernel, sig, value in self.entries:
+            if neighbors is neighbor_indices and sig == sigma and torch.equal(kernel, kernel_points):
+                return value
+        value = kernel_influences(q_points, s_points, neighbor_indices, kernel_points, sigma)
+        self.entries.append((neighbor_indices, kernel_points, sigma, value))
+        return value
 
 
 class KPConv(nn.Module):
@@ -40,18 +61,20 @@ class KPConv(nn.Module):
         nn.init.kaiming_uniform_(self.weights, a=5 ** 0.5)
 
     def forward(self, s_feats: torch.Tensor, q_points: torch.Tensor, s_points: torch.Tensor,
-                neighbor_indices: torch.Tensor) -> torch.Tensor:
-        flat_weights = self.weights.reshape(-1, self.out_channels)             # (K*C, O)
+                neighbor_indices: torch.Tensor, cache: InfluenceCache | None = None) -> torch.Tensor:
+        if cache is not None:
+            influences = cache.get(q_points, s_points, neighbor_indices, self.kernel_points, self.sigma)
+        else:
+            influences = kernel_influences(q_points, s_points, neighbor_indices, self.kernel_points, self.sigma)
+        flat_weights = self.weights.reshape(-1, self.out_channels)                 # (K*C, O)
         positive = gather_rows((s_feats.sum(dim=1) > 0).to(s_feats.dtype).unsqueeze(1),
-                               neighbor_indices).sum(dim=(1, 2))               # (M,)
+                               neighbor_indices).sum(dim=(1, 2))                   # (M,)
         outputs = []
         for start in range(0, len(q_points), KPCONV_CHUNK_ROWS):
             rows = slice(start, start + KPCONV_CHUNK_ROWS)
-            indices = neighbor_indices[rows]
-            influences = kernel_influences(q_points[rows], s_points, indices,
-                                           self.kernel_points, self.sigma)    # (m, K, H)
-            weighted = torch.bmm(influences, gather_rows(s_feats, indices))  # (m, K, C)
-            outputs.append(weighted.reshape(len(indices), -1) @ flat_weights)
+            weighted = torch.bmm(influences[rows].transpose(1, 2),
+                                 gather_rows(s_feats, neighbor_indices[rows]))    # (m, K, C)
+            outputs.append(weighted.reshape(weighted.shape[0], -1) @ flat_weights)
         output = torch.cat(outputs, dim=0) if outputs else s_feats.new_zeros(0, self.out_channels)
         output = output / torch.clamp(positive, min=1.0).unsqueeze(1)
         return output + self.bias if self.bias is not None else output
