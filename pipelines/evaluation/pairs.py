@@ -89,11 +89,8 @@ def putative_correspondences(backend: str, source: o3d.geometry.PointCloud,
     their RANSAC / FGR consume). GeoTransformer: the model's `match` correspondences.
     """
     if backend == "geotransformer":
-        model = geotransformer_model(config["geotransformer_weights"])
-        if model is None:
-            raise ValueError("the geotransformer inlier ratio needs its match() API: pass the "
-                             "weights (--weights PATH)")
-        match = model.match(source, target)
+        match = geotransformer_model(config["geotransformer_weights"]).match(
+            source, target, seed=config["seed"])
         return np.asarray(match.source_points), np.asarray(match.target_points)
     source_down, source_fpfh = preprocess_fpfh(source, config["voxel_size"])
     target_down, target_fpfh = preprocess_fpfh(target, config["voxel_size"])

@@ -1,4 +1,27 @@
-"""Multiway reconstruction: RGB-D or fragment folders -> pose graphs, trajectory, scene."""
+"""Multiway reconstruction: RGB-D or fragment folders -> pose graphs, trajectory, scene.
+
+    from pipelines import reconstruct
+    report = reconstruct("scan/", "out/", {"global_registration": "fpfh-ransac"})
+
+CLI: `o3d-geotr reconstruct [INPUT] [--out DIR] [--config config.json] [--backend ...]`.
+
+Stages (each a function here): `make_fragment` (RGB-D odometry, fragment pose graph, TSDF),
+`register_fragments` (odometry edges + back-end loop closures, weak-edge rule),
+`optimize_pose_graph` (LM + line processes), `refine_pose_graph` (multi-scale ICP), second
+optimisation, `integrate_scene` / `merge_fragments`.
+
+Out folder:
+    fragments/fragment_NNN.{json,ply}, fragment_optimized_NNN.json   (RGB-D input only)
+    scene/global_registration.json, global_registration_optimized.json,
+          refined_registration.json, refined_registration_optimized.json   (Open3D JSON)
+    scene/trajectory.log (Redwood, camera-to-world per frame; per fragment for fragment
+          input), scene/trajectory_tum.txt (TUM, timestamp = index / frame_rate)
+    scene/integrated.ply (TSDF mesh; the merged points for fragment input),
+          scene/integrated_points.ply, scene/scene.glb (binary glTF, vertex colours)
+    report.json (per stage: seconds, counts, every edge with kept/rejected and why)
+    cache/pairs/*.json (per-pair results keyed by inputs + settings), .state/ (resume)
+Config keys and defaults: `DEFAULT_CONFIG` in `config.py`.
+"""
 from .config import DEFAULT_CONFIG, load_config
 from .fragments import make_fragment, make_fragment_pose_graph
 from .inputs import discover_input

@@ -29,20 +29,22 @@ def backend_settings(backend: str, config: Mapping[str, Any]) -> dict[str, Any]:
 
 @functools.lru_cache(maxsize=2)
 def geotransformer_model(weights: str) -> Any:
-    """Load GeoTransformer weights once per process ("" -> the package's default model)."""
+    """Load GeoTransformer weights once per process ("" -> the package's bundled weights)."""
     import o3d_geotr
-    if not hasattr(o3d_geotr, "registration_geotransformer"):
-        raise ValueError("the geotransformer back-end is not available in this installation of "
-                         "o3d_geotr; use --backend fpfh-ransac or --backend fgr")
-    if not weights:
-        return None
-    return o3d_geotr.load_model(weights, config="3dmatch", device="cpu")
+    return o3d_geotr.load_model(weights or None, config="3dmatch", device="cpu")
 
 
 def check_backend(backend: str, config: Mapping[str, Any]) -> None:
     """Fail early (before hours of fragment making) if the back-end cannot run."""
     if backend == "geotransformer":
-        geotransformer_model(config["geotransformer_weights"])
+        try:
+            geotransformer_model(config["geotransformer_weights"])
+        except AttributeError:
+            raise ValueError("this o3d_geotr has no GeoTransformer API (load_model); use "
+                             "--backend fpfh-ransac or fgr") from None
+        except ValueError as error:
+            raise ValueError(f"{error} (here: --weights PATH, or --backend fpfh-ransac / "
+                             "fgr)") from None
 
 
 def register_global(backend: str, source: o3d.geometry.PointCloud,
@@ -58,6 +60,6 @@ def register_global(backend: str, source: o3d.geometry.PointCloud,
         return baselines.registration_fgr(source, target, voxel_size=config["voxel_size"],
                                           seed=config["seed"])
     import o3d_geotr
-    model = geotransformer_model(config["geotransformer_weights"])
-    o3d.utility.random.seed(config["seed"])
-    return o3d_geotr.registration_geotransformer(source, target, model=model)
+    return o3d_geotr.registration_geotransformer(
+        source, target, model=geotransformer_model(config["geotransformer_weights"]),
+        seed=config["seed"])

@@ -6,7 +6,7 @@ from pathlib import Path
 import click
 
 from .config import BACKEND_ALIASES, BACKENDS, load_config, read_config_file
-from .demo import demo_sequence
+from .demo import DEMO_CONFIG, demo_sequence
 from .pipeline import REPORT, reconstruct
 
 
@@ -36,15 +36,21 @@ def reconstruct_command(input: Path | None, out: Path, config_path: Path | None,
                         backend: str | None, weights: str | None, voxel_size: float | None,
                         n_frames_per_fragment: int | None, depth_scale: float | None,
                         depth_max: float | None, seed: int | None, quiet: bool) -> None:
-    """Reconstruct an RGB-D folder or a fragment folder (INPUT; default: the demo sequence)."""
+    """Reconstruct an RGB-D folder or a fragment folder INPUT into --out.
+
+    Without INPUT it runs on the demo sequence: a 150-frame synthetic scan generated once
+    into $O3D_GEOTR_CACHE/demo_sequence (default ~/.cache/o3d_geotr/demo_sequence).
+    """
     overrides = {"global_registration": backend, "geotransformer_weights": weights,
                  "voxel_size": voxel_size, "n_frames_per_fragment": n_frames_per_fragment,
                  "depth_scale": depth_scale, "depth_max": depth_max, "seed": seed}
     try:
         raw = read_config_file(config_path) if config_path else {}
         raw.update({k: v for k, v in overrides.items() if v is not None})
+        if input is None:
+            raw = {**DEMO_CONFIG, **raw}
         load_config(None, raw)
-        source = input if input is not None else demo_sequence()
+        source = input if input is not None else demo_sequence(progress=not quiet)
         report = reconstruct(source, out, raw, progress=not quiet)
     except ValueError as error:
         raise InputError(str(error)) from None

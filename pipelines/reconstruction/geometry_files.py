@@ -63,7 +63,8 @@ def write_pose_graph(path: str | Path, pose_graph: o3d.pipelines.registration.Po
 
 def read_pose_graph(path: str | Path) -> o3d.pipelines.registration.PoseGraph:
     """Read an Open3D JSON pose graph; raise ValueError if it has no nodes."""
-    pose_graph = o3d.io.read_pose_graph(str(path))
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        pose_graph = o3d.io.read_pose_graph(str(path))  # warns on graphs without edges
     if len(pose_graph.nodes) == 0:
         raise ValueError(f"{path} holds no pose graph nodes; delete it so that the run redoes it")
     return pose_graph

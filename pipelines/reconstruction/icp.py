@@ -12,13 +12,15 @@ LAMBDA_GEOMETRIC = 0.968  # Open3D reconstruction system's coloured-ICP weight
 
 def multiscale_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
                    voxel_sizes: list[float], max_iterations: list[int], init: np.ndarray,
-                   method: str = "color") -> tuple[np.ndarray, np.ndarray]:
-    """Refine `init` (source -> target) coarse to fine; return (transformation, information).
+                   method: str = "color") -> tuple[np.ndarray, np.ndarray, bool]:
+    """Refine `init` (source -> target) coarse to fine.
 
     At each scale both clouds are voxel-downsampled, normals estimated (radius 2 voxels) and
-    ICP run with a 1.4-voxel correspondence distance, as Open3D's reconstruction system; the
-    information matrix is that of the finest scale.
+    ICP run with a 1.4-voxel correspondence distance, as Open3D's reconstruction system.
     `method` "color" falls back to point-to-plane when a cloud has no colours.
+    Guard: if the result fits worse than `init` at the finest scale (lower fitness, or
+    equal fitness and higher RMSE) ICP has diverged and `init` is kept.
+    Returns (transformation, information at the finest scale, kept_initial).
     """
     if method == "color" and not (source.has_colors() and target.has_colors()):
         method = "point_to_plane"
@@ -42,6 +44,11 @@ def multiscale_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCl
             result = reg.registration_icp(src, tgt, distance, transformation, estimation,
                                           criteria)
         transformation = result.transformation
+    before = reg.evaluate_registration(src, tgt, distance, np.asarray(init, dtype=float))
+    after = reg.evaluate_registration(src, tgt, distance, transformation)
+    kept_initial = (after.fitness, -after.inlier_rmse) < (before.fitness, -before.inlier_rmse)
+    if kept_initial:
+        transformation = np.asarray(init, dtype=float)
     information = reg.get_information_matrix_from_point_clouds(src, tgt, distance,
                                                                 transformation)
-    return quantize_transform(transformation), quantize_information(information)
+    return quantize_transform(transformation), quantize_information(information), kept_initial

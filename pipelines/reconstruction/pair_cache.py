@@ -16,6 +16,9 @@ import numpy as np
 
 from .atomic import write_json_atomic
 
+# Bumped when what a record holds or how it is computed changes; old records are then unused.
+CACHE_VERSION = 2
+
 
 @functools.lru_cache(maxsize=None)
 def file_digest(path: Path, size: int, mtime_ns: int) -> str:
@@ -42,7 +45,7 @@ class PairCache:
     def key(self, kind: str, source: Path, target: Path, settings: dict[str, Any],
             init: np.ndarray | None = None) -> str:
         """Cache key for registering `source` onto `target`."""
-        question = {"kind": kind, "source": digest_of(source), "target": digest_of(target),
+        question = {"version": CACHE_VERSION, "kind": kind, "source": digest_of(source), "target": digest_of(target),
                     "settings": settings,
                     "init": None if init is None else np.asarray(init).round(12).tolist()}
         return hashlib.sha256(json.dumps(question, sort_keys=True).encode()).hexdigest()

@@ -38,6 +38,8 @@ REFINED_POSE_GRAPH = "scene/refined_registration.json"
 REFINED_POSE_GRAPH_OPTIMIZED = "scene/refined_registration_optimized.json"
 REPORT = "report.json"
 PAIR_CACHE = "cache/pairs"
+# Part of every stage key: bumped when a stage's results change for the same settings.
+PIPELINE_VERSION = "2"
 
 # The config keys each stage's result depends on (its resume key hashes them).
 STAGE_SETTINGS = {
@@ -66,7 +68,7 @@ class _Run:
         self.state = RunState(out)
         self.cache = PairCache(out / PAIR_CACHE)
         self.report: dict[str, Any] = {"stages": {}}
-        self.key = stage_key("", config, (), _input_fingerprint(source))
+        self.key = stage_key(PIPELINE_VERSION, config, (), _input_fingerprint(source))
         self._clouds: list[o3d.geometry.PointCloud] | None = None
 
     def bar(self, description: str, total: int) -> tqdm:
@@ -184,10 +186,10 @@ def refine(run: _Run) -> dict[str, Any]:
     """Stage 4a-b: multi-scale ICP per kept edge, then the second optimisation."""
     optimized = read_pose_graph(run.out / GLOBAL_POSE_GRAPH_OPTIMIZED)
     with run.bar("refinement", len(optimized.edges)) as bar:
-        refined = refine_pose_graph(run.fragment_paths, run.clouds, optimized, run.config,
-                                    run.cache, lambda: bar.update())
+        refined, diverged = refine_pose_graph(run.fragment_paths, run.clouds, optimized,
+                                              run.config, run.cache, lambda: bar.update())
     write_pose_graph(run.out / REFINED_POSE_GRAPH, refined)
-    return {"edges_refined": len(refined.edges),
+    return {"edges_refined": len(refined.edges), "icp_kept_initial": diverged,
             **_optimize(run, REFINED_POSE_GRAPH, REFINED_POSE_GRAPH_OPTIMIZED)}
 
 

@@ -21,13 +21,17 @@ REFINE_ITERATIONS = [50, 30, 14]
 
 def refine_pose_graph(paths: Sequence[Path], clouds: Sequence[o3d.geometry.PointCloud],
                       optimized: reg.PoseGraph, config: Mapping[str, Any], cache: PairCache,
-                      on_edge: Callable[[], None] = lambda: None) -> reg.PoseGraph:
-    """Re-register each edge of `optimized` by multi-scale ICP; return the refined graph."""
+                      on_edge: Callable[[], None] = lambda: None) -> tuple[reg.PoseGraph, int]:
+    """Re-register each edge of `optimized` by multi-scale ICP.
+
+    Returns the refined graph and the number of edges where ICP diverged and the optimised
+    relative pose was kept (see `multiscale_icp`).
+    """
     voxel = config["voxel_size"]
     scales = [voxel, voxel / 2, voxel / 4]
     settings = {"voxel_sizes": scales, "iterations": REFINE_ITERATIONS,
                 "icp_method": config["icp_method"]}
-    refined = reg.PoseGraph()
+    refined, diverged = reg.PoseGraph(), 0
     for node in optimized.nodes:
         refined.nodes.append(reg.PoseGraphNode(np.asarray(node.pose)))
     for edge in optimized.edges:
@@ -36,11 +40,12 @@ def refine_pose_graph(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Point
         key = cache.key("refine-icp", paths[s], paths[t], settings, init)
         record = cache.get(key)
         if record is None:
-            transformation, information = multiscale_icp(clouds[s], clouds[t], scales,
-                                                         REFINE_ITERATIONS, init,
-                                                         config["icp_method"])
-            record = cache.put(key, transformation, information)
+            transformation, information, kept_initial = multiscale_icp(
+                clouds[s], clouds[t], scales, REFINE_ITERATIONS, init, config["icp_method"])
+            record = cache.put(key, transformation, information,
+                               icp_kept_initial=kept_initial)
+        diverged += bool(record["icp_kept_initial"])
         refined.edges.append(reg.PoseGraphEdge(s, t, record["transformation"],
                                                record["information"], uncertain=edge.uncertain))
         on_edge()
-    return refined
+    return refined, diverged

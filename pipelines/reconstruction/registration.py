@@ -42,10 +42,10 @@ def register_odometry_pair(paths: Sequence[Path], clouds: Sequence[o3d.geometry.
     key = cache.key("odometry-icp", paths[s], paths[t], settings, init)
     record = cache.get(key)
     if record is None:
-        transformation, information = multiscale_icp(
+        transformation, information, kept_initial = multiscale_icp(
             clouds[s], clouds[t], [config["voxel_size"]], [ODOMETRY_ICP_ITERATIONS], init,
             config["icp_method"])
-        record = cache.put(key, transformation, information)
+        record = cache.put(key, transformation, information, icp_kept_initial=kept_initial)
     return {**record, "source": s, "target": t, "kind": "odometry", "kept": True,
             "reason": "odometry"}
 

@@ -1,0 +1,171 @@
+"""Multiway benchmark: ATE of the same reconstruction pipeline with each back-end.
+
+On held-out synthetic sequences (generated here with `pipelines.synthetic`, seeds from
+--seed on, which training data must not use) or on given RGB-D folders (--input, each with
+a ground-truth trajectory, default `trajectory.log`), every back-end runs the same pipeline
+in the same process; stage 1 (fragments) is made once per sequence and shared, so the
+back-ends see identical fragments. Prints ATE (m) per sequence and back-end, wall time per
+stage (median of --repeats runs), loop closures kept / rejected / pruned, and whether
+geotransformer beat both classical back-ends. Back-ends that cannot run here (e.g.
+geotransformer without weights) are reported as unavailable, not skipped silently.
+
+    python bench/multiway.py --sequences 3 --frames 1000 --markdown
+    python bench/multiway.py --input ../shared/data/rgbd_frames --gt odometry.log \
+        --config '{"n_frames_per_fragment": 2}' --backends fpfh-ransac fgr
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from pipelines import reconstruct  # noqa: E402
+from pipelines.evaluation import evaluate_trajectory_files  # noqa: E402
+from pipelines.reconstruction.backends import check_backend  # noqa: E402
+from pipelines.reconstruction.config import BACKENDS, load_config  # noqa: E402
+from pipelines.reconstruction.state import STATE_FOLDER  # noqa: E402
+
+STAGES = ("fragments", "registration", "optimization", "refinement", "scene")
+
+
+def make_sequences(work: Path, count: int, frames: int, seed: int,
+                   frames_per_fragment: int) -> list[Path]:
+    """Generate (or reuse) `count` synthetic sequences under work/sequences."""
+    from pipelines.synthetic import SynthConfig, generate_scene
+    folders = []
+    for index in range(count):
+        folder = work / "sequences" / f"seed{seed}_scene{index}_{frames}f"
+        if not (folder / "trajectory.log").is_file():
+            generate_scene(folder, seed=seed, index=index, overwrite=True, progress=True,
+                           config=SynthConfig(frames=frames,
+                                              frames_per_fragment=frames_per_fragment))
+        folders.append(folder)
+    return folders
+
+
+def share_fragments(done: Path, fresh: Path) -> None:
+    """Give `fresh` the finished stage 1 of `done`, so it resumes after fragments."""
+    fresh.mkdir(parents=True, exist_ok=True)
+    shutil.copytree(done / "fragments", fresh / "fragments", dirs_exist_ok=True)
+    (fresh / STATE_FOLDER).mkdir(exist_ok=True)
+    for record in (done / STATE_FOLDER).glob("fragment*.json"):
+        shutil.copy(record, fresh / STATE_FOLDER / record.name)
+
+
+def run_backend(sequence: Path, gt: Path, backend: str, config: dict, work: Path,
+                repeats: int) -> dict:
+    """Reconstruct `sequence` `repeats` times with `backend`; ATE and median stage times."""
+    fragments_done = work / "runs" / sequence.name / "fragments_only"
+    timings: dict[str, list[float]] = {stage: [] for stage in STAGES}
+    report: dict = {}
+    for repeat in range(repeats):
+        out = work / "runs" / sequence.name / f"{backend}_{repeat}"
+        shutil.rmtree(out, ignore_errors=True)
+        if (fragments_done / STATE_FOLDER / "fragments.json").is_file():
+            share_fragments(fragments_done, out)
+        start = time.perf_counter()
+        report = reconstruct(sequence, out, {**config, "global_registration": backend},
+                             progress=True)
+        wall = time.perf_counter() - start
+        if not fragments_done.exists() and "fragments" in report["stages"]:
+            share_fragments(out, fragments_done)
+        for stage, values in report["stages"].items():
+            timings[stage].append(values["seconds"])
+        timings.setdefault("wall", []).append(wall)
+    ate = evaluate_trajectory_files(out / "scene" / "trajectory.log", gt,
+                                    config.get("frame_rate", 30.0))
+    registration = report["stages"]["registration"]
+    return {"ate_rmse": ate.ate_rmse, "ate_max": ate.summary["max"],
+            "frames": ate.summary["frames"],
+            "seconds": {k: statistics.median(v) for k, v in timings.items() if v},
+            "loop_closures_kept": registration["loop_closures_kept"],
+            "loop_closures_rejected": registration["loop_closures_rejected"],
+            "loop_closures_pruned": report["stages"]["optimization"]["loop_closures_pruned"]
+            + report["stages"]["refinement"]["loop_closures_pruned"]}
+
+
+def markdown(results: dict) -> str:
+    """Rows: sequence x back-end; ATE, stage times (s), loop closures kept/rejected/pruned."""
+    lines = ["| sequence | back-end | frames | ATE RMSE (m) | ATE max (m) | "
+             + " | ".join(f"{s} (s)" for s in STAGES) + " | loops kept/rej/pruned |",
+             "|" + "---|" * (7 + len(STAGES))]
+    for sequence, rows in results.items():
+        for backend, row in rows.items():
+            if "unavailable" in row:
+                lines.append(f"| {sequence} | {backend} | - | unavailable: "
+                             f"{row['unavailable']} |" + " |" * (2 + len(STAGES)))
+                continue
+            times = " | ".join(f"{row['seconds'].get(s, 0.0):.1f}" for s in STAGES)
+            lines.append(f"| {sequence} | {backend} | {row['frames']} | {row['ate_rmse']:.4f} | "
+                         f"{row['ate_max']:.4f} | {times} | {row['loop_closures_kept']}/"
+                         f"{row['loop_closures_rejected']}/{row['loop_closures_pruned']} |")
+    return "\n".join(lines)
+
+
+def verdicts(results: dict) -> list[str]:
+    """Per sequence: did geotransformer get a lower ATE than every classical back-end?"""
+    lines = []
+    for sequence, rows in results.items():
+        learned = rows.get("geotransformer", {})
+        others = [r["ate_rmse"] for b, r in rows.items() if b != "geotransformer"
+                  and "ate_rmse" in r]
+        if "ate_rmse" not in learned:
+            lines.append(f"{sequence}: geotransformer not run ({learned.get('unavailable')})")
+        else:
+            better = all(learned["ate_rmse"] < other for other in others)
+            lines.append(f"{sequence}: geotransformer ATE {learned['ate_rmse']:.4f} m "
+                         f"{'<' if better else 'NOT <'} classical "
+                         f"{', '.join(f'{o:.4f}' for o in others)}")
+    return lines
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--input", nargs="*", type=Path, default=[],
+                        help="RGB-D sequence folders with ground truth (default: generate)")
+    parser.add_argument("--gt", default="trajectory.log",
+                        help="ground-truth trajectory file name inside each sequence")
+    parser.add_argument("--sequences", type=int, default=3)
+    parser.add_argument("--frames", type=int, default=1000)
+    parser.add_argument("--seed", type=int, default=1000, help="held-out synthetic seed")
+    parser.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=BACKENDS)
+    parser.add_argument("--weights", default="", help="GeoTransformer weights")
+    parser.add_argument("--config", default="{}", help="JSON of config overrides")
+    parser.add_argument("--repeats", type=int, default=1, help="runs per back-end (timing)")
+    parser.add_argument("--work", type=Path, default=Path("bench_multiway"))
+    parser.add_argument("--markdown", action="store_true")
+    parser.add_argument("--output", type=Path, help="write all results as JSON")
+    args = parser.parse_args()
+    config = {"n_frames_per_fragment": 100, **json.loads(args.config),
+              "geotransformer_weights": args.weights}
+    load_config(None, config)
+    sequences = args.input or make_sequences(args.work, args.sequences, args.frames, args.seed,
+                                             config["n_frames_per_fragment"])
+    results: dict = {}
+    for sequence in sequences:
+        rows = results.setdefault(sequence.name, {})
+        for backend in args.backends:
+            try:
+                check_backend(backend, load_config(None, {**config,
+                                                          "global_registration": backend}))
+            except (ValueError, OSError, ImportError) as error:
+                rows[backend] = {"unavailable": str(error).split(";")[0]}
+                continue
+            rows[backend] = run_backend(sequence, sequence / args.gt, backend, config,
+                                        args.work, args.repeats)
+            print(f"{sequence.name} {backend}: ATE {rows[backend]['ate_rmse']:.4f} m",
+                  flush=True)
+    print(markdown(results) if args.markdown else json.dumps(results, indent=1))
+    print("\n".join(verdicts(results)))
+    if args.output:
+        args.output.write_text(json.dumps(results, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
