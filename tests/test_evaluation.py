@@ -11,8 +11,8 @@ from click.testing import CliRunner
 from scipy.spatial.transform import Rotation
 
 from cli import main
-from pipelines.evaluation.pairs import (evaluate_pairs, rotation_error_degrees,
-                                        transformation_rmse)
+from pipelines.evaluation.pairs import (discover_scenes, evaluate_pairs, fragment_path,
+                                        rotation_error_degrees, transformation_rmse)
 from pipelines.evaluation.png import encode_png
 from pipelines.evaluation.trajectory import evaluate_trajectory_files, rigid_alignment
 from pipelines.io_formats import FragmentPairs, write_camera_poses_log, write_gt_info, \
@@ -174,3 +174,24 @@ def test_pairs_cli_bad_dataset(tmp_path):
     result = CliRunner().invoke(main, ["evaluate", "pairs", str(tmp_path), "--backend",
                                        "fpfh-ransac"])
     assert result.exit_code == 2 and "gt.log" in result.output
+
+
+def test_split_layout_finds_gt_and_clouds(tmp_path):
+    """Synthetic layout: OUT/3DMatch/<scene>/gt.* apart from OUT/<scene>/fragments/*.ply."""
+    benchmark = tmp_path / "3DMatch" / "room"
+    benchmark.mkdir(parents=True)
+    (benchmark / "gt.log").write_text("")
+    fragments = tmp_path / "room" / "fragments"
+    fragments.mkdir(parents=True)
+    (fragments / "cloud_bin_3.ply").write_text("")
+    (fragments / "gt.log").write_text("")
+    assert discover_scenes(tmp_path / "3DMatch") == [benchmark]
+    assert discover_scenes(tmp_path) == [fragments]
+    assert fragment_path(benchmark, 3, tmp_path) == fragments / "cloud_bin_3.ply"
+    with pytest.raises(ValueError, match="cloud_bin_4.ply.*--fragments"):
+        fragment_path(benchmark, 4, tmp_path)
+
+
+def test_pairs_geotransformer_without_weights_fails_before_registering(toy_dataset):
+    with pytest.raises(ValueError, match="weights"):
+        evaluate_pairs(toy_dataset, ["fpfh-ransac", "geotransformer"], load_config())

@@ -99,12 +99,17 @@ def test_outputs_and_report(run):
     assert all("seconds" in stage for stage in on_disk["stages"].values())
 
 
-def test_rerun_resumes_everything(run):
+def test_rerun_resumes_everything(run, tmp_path):
     out, _ = run
     before = (out / "scene" / "trajectory.log").read_bytes()
-    report = reconstruct(FRAMES, out, CONFIG)
+    stale = out / "scene" / ".integrated.k2j4.tmp.ply"  # what a kill mid-write leaves
+    stale.write_bytes(b"half a mesh")
+    config_file = tmp_path / "config.json"
+    config_file.write_text(json.dumps(CONFIG))
+    report = reconstruct(FRAMES, out, config_file)
     assert all(stage["resumed"] for stage in report["stages"].values())
     assert (out / "scene" / "trajectory.log").read_bytes() == before
+    assert not stale.exists() and report["stale_temporary_files_removed"] == 1
 
 
 def test_changed_backend_keeps_fragments_and_redoes_registration(run, tmp_path):
@@ -154,3 +159,28 @@ def test_fragment_folder_input_skips_stage_one(run, tmp_path):
         assert np.linalg.norm(pose[:3, 3] - np.asarray(node.pose)[:3, 3]) < 0.02
     gltf = pygltflib.GLTF2.load_binary(str(tmp_path / "out" / "scene" / "scene.glb"))
     assert gltf.meshes[0].primitives[0].mode == pygltflib.POINTS
+
+
+@pytest.mark.slow
+def test_geotransformer_backend_runs_in_the_pipeline(tmp_path):
+    """Plumbing of the default back-end with the reference's deterministic test weights
+    (untrained, so the loop closure is expected to fail the weak-edge rule)."""
+    torch = pytest.importorskip("torch")
+    golden = SHARED / "reference" / "golden_weights.py"
+    if not golden.is_file():
+        pytest.skip("../shared/reference/golden_weights.py absent")
+    sys.path.insert(0, str(golden.parent))
+    try:
+        from golden_weights import golden_state_dict
+    finally:
+        sys.path.pop(0)
+    weights = tmp_path / "golden.pth"
+    torch.save({k: torch.as_tensor(v) for k, v in golden_state_dict("3dmatch").items()}, weights)
+    report = reconstruct(FRAMES, tmp_path / "out", {**CONFIG, "global_registration":
+                                                    "geotransformer",
+                                                    "geotransformer_weights": str(weights)})
+    registration = report["stages"]["registration"]
+    assert registration["backend"] == "geotransformer"
+    loop = [e for e in registration["edges"] if e["kind"] == "loop_closure"]
+    assert len(loop) == 1 and loop[0]["overlap"] is not None and loop[0]["reason"]
+    assert (tmp_path / "out" / "scene" / "scene.glb").is_file()

@@ -55,14 +55,17 @@ def trajectory_command(estimated: Path, ground_truth: Path, plot: Path | None,
 @click.option("--voxel-size", type=float, default=0.05, show_default=True,
               help="FPFH back-ends' voxel, metres.")
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--fragments", "fragments_root", type=click.Path(path_type=Path),
+              help="Root of <scene>/cloud_bin_<i>.ply when not beside gt.log.")
 @click.option("--output", type=click.Path(path_type=Path), help="Write all results as JSON.")
 def pairs_command(dataset: Path, backends: tuple[str, ...], weights: str | None,
-                  voxel_size: float, seed: int, output: Path | None) -> None:
+                  voxel_size: float, seed: int, fragments_root: Path | None,
+                  output: Path | None) -> None:
     """3DMatch protocol (IR, FMR, RR, RRE, RTE) on DATASET (3DMatch layout)."""
     try:
         config = load_config(None, {"voxel_size": voxel_size, "seed": seed,
                                     "geotransformer_weights": weights})
-        result = evaluate_pairs(dataset, backends, config)
+        result = evaluate_pairs(dataset, backends, config, fragments_root)
     except ValueError as error:
         raise InputError(str(error)) from None
     click.echo(format_table(result["table"]))

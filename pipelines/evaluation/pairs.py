@@ -1,8 +1,9 @@
 """The 3DMatch pair-registration protocol on a 3DMatch-layout folder.
 
-Layout: DATASET/<scene>/cloud_bin_<i>.ply with gt.log and gt.info in the scene folder (or
-DATASET itself is one scene). gt.log entry (i, j) maps fragment j into fragment i, so each
-pair registers source j onto target i.
+Layout: DATASET/<scene>/ (or DATASET/<scene>/fragments/, the synthetic generator's, or
+DATASET itself) with gt.log and gt.info; cloud_bin_<i>.ply beside them or, as in the
+official 3DMatch split of benchmark files and fragments, under FRAGMENTS/<scene>/.
+gt.log entry (i, j) maps fragment j into fragment i: each pair registers j onto i.
 
 Metrics (as the 3DMatch / GeoTransformer evaluations):
 - inlier ratio (IR): share of a back-end's putative correspondences within 10 cm under the
@@ -27,7 +28,7 @@ from scipy.spatial.transform import Rotation
 
 from o3d_geotr.baselines import preprocess_fpfh
 from pipelines.io_formats import read_gt_info, read_gt_log
-from pipelines.reconstruction.backends import geotransformer_model, register_global
+from pipelines.reconstruction.backends import check_backend, geotransformer_model, register_global
 from pipelines.reconstruction.inputs import read_fragment
 
 INLIER_DISTANCE = 0.1       # metres
@@ -112,21 +113,42 @@ def inlier_ratio(source_points: np.ndarray, target_points: np.ndarray,
 
 
 def discover_scenes(dataset: str | Path) -> list[Path]:
-    """Scene folders holding gt.log (DATASET itself if it is one); ValueError if none."""
+    """Folders holding gt.log: DATASET, DATASET/<scene> or DATASET/<scene>/fragments."""
     dataset = Path(dataset)
     if not dataset.is_dir():
         raise ValueError(f"dataset {dataset} is not a folder")
     if (dataset / "gt.log").is_file():
         return [dataset]
-    scenes = sorted(p for p in dataset.iterdir() if (p / "gt.log").is_file())
+    scenes = sorted({p.parent for p in list(dataset.glob("*/gt.log"))
+                     + list(dataset.glob("*/fragments/gt.log"))})
     if not scenes:
         raise ValueError(f"{dataset} has no gt.log, nor any sub-folder with one; expected the "
                          "3DMatch layout <scene>/cloud_bin_<i>.ply + gt.log + gt.info")
     return scenes
 
 
-def evaluate_scene(scene: Path, backends: Sequence[str],
-                   config: Mapping[str, Any]) -> list[PairEvaluation]:
+def scene_name(folder: Path) -> str:
+    """`<scene>` of <scene>/ or <scene>/fragments/."""
+    return folder.parent.name if folder.name == "fragments" else folder.name
+
+
+def fragment_path(scene: Path, index: int, fragments_root: Path | None) -> Path:
+    """cloud_bin_<index>.ply beside gt.log, else under FRAGMENTS/<scene>[/fragments]/."""
+    name = f"cloud_bin_{index}.ply"
+    places = [scene]
+    if fragments_root is not None:
+        places += [fragments_root / scene_name(scene),
+                   fragments_root / scene_name(scene) / "fragments"]
+    for place in places:
+        if (place / name).is_file():
+            return place / name
+    raise ValueError(f"{name} (named by {scene / 'gt.log'}) is in none of "
+                     f"{', '.join(str(p) for p in places)}; pass --fragments ROOT if the "
+                     "clouds are kept apart from the benchmark files")
+
+
+def evaluate_scene(scene: Path, backends: Sequence[str], config: Mapping[str, Any],
+                   fragments_root: Path | None = None) -> list[PairEvaluation]:
     """Register every gt.log pair of `scene` with every back-end."""
     poses = read_gt_log(scene / "gt.log").matrices
     info_path = scene / "gt.info"
@@ -137,10 +159,7 @@ def evaluate_scene(scene: Path, backends: Sequence[str],
 
     def cloud(index: int) -> o3d.geometry.PointCloud:
         if index not in clouds:
-            path = scene / f"cloud_bin_{index}.ply"
-            if not path.is_file():
-                raise ValueError(f"{path} is missing (named by {scene / 'gt.log'})")
-            clouds[index] = read_fragment(path)
+            clouds[index] = read_fragment(fragment_path(scene, index, fragments_root))
         return clouds[index]
 
     results = []
@@ -155,7 +174,7 @@ def evaluate_scene(scene: Path, backends: Sequence[str],
             source_points, target_points = putative_correspondences(backend, cloud(j),
                                                                     cloud(i), config)
             results.append(PairEvaluation(
-                scene.name, backend, j, i,
+                scene_name(scene), backend, j, i,
                 inlier_ratio(source_points, target_points, ground_truth),
                 transformation_rmse(estimate, ground_truth, informations[(i, j)]),
                 rotation_error_degrees(estimate, ground_truth),
@@ -180,16 +199,20 @@ def summarize(results: Sequence[PairEvaluation]) -> dict[str, float]:
     }
 
 
-def evaluate_pairs(dataset: str | Path, backends: Sequence[str],
-                   config: Mapping[str, Any]) -> dict[str, Any]:
+def evaluate_pairs(dataset: str | Path, backends: Sequence[str], config: Mapping[str, Any],
+                   fragments_root: str | Path | None = None) -> dict[str, Any]:
     """Per-scene and mean-over-scenes metrics for each back-end, plus every pair's record."""
     scenes = discover_scenes(dataset)
+    for backend in backends:
+        check_backend(backend, config)
+    root = Path(fragments_root) if fragments_root is not None else None
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        pairs = [r for scene in scenes for r in evaluate_scene(scene, backends, config)]
+        pairs = [r for scene in scenes for r in evaluate_scene(scene, backends, config, root)]
     table: dict[str, dict[str, dict[str, float]]] = {}
     for backend in backends:
-        per_scene = {scene.name: summarize([r for r in pairs if r.backend == backend
-                                            and r.scene == scene.name]) for scene in scenes}
+        names = [scene_name(scene) for scene in scenes]
+        per_scene = {name: summarize([r for r in pairs if r.backend == backend
+                                      and r.scene == name]) for name in names}
         keys = next(iter(per_scene.values())).keys()
         mean = {key: float(np.nanmean([s[key] for s in per_scene.values()]))
                 if any(np.isfinite(s[key]) for s in per_scene.values()) else float("nan")

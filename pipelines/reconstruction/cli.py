@@ -55,11 +55,11 @@ def reconstruct_command(input: Path | None, out: Path, config_path: Path | None,
     except ValueError as error:
         raise InputError(str(error)) from None
     registration = report["stages"]["registration"]
-    seconds = sum(stage["seconds"] for stage in report["stages"].values())
+    resumed = [name for name, stage in report["stages"].items() if stage["resumed"]]
     click.echo(f"{report['input_kind']} input {source}: "
                f"{registration['pairs']} pairs, {registration['odometry_edges']} odometry "
                f"edges, loop closures {registration['loop_closures_kept']} kept / "
                f"{registration['loop_closures_rejected']} rejected "
-               f"({registration['backend']}); {seconds:.1f} s of stage time")
+               f"({registration['backend']}); resumed: {', '.join(resumed) or 'nothing'}")
     click.echo(f"scene: {out / report['outputs']['mesh']}, {out / report['outputs']['glb']}, "
                f"{out / report['outputs']['trajectory_log']}; report: {out / REPORT}")

@@ -82,6 +82,10 @@ def validate_config(config: Mapping[str, Any]) -> dict[str, Any]:
         raise ValueError(f"global_registration {merged['global_registration']!r} is not one of "
                          f"{list(BACKENDS)}")
     merged["global_registration"] = backend
+    if not isinstance(merged["path_intrinsic"], str) or not isinstance(
+            merged["geotransformer_weights"], str):
+        raise ValueError("config keys 'path_intrinsic' and 'geotransformer_weights' must be "
+                         "strings (file paths, or \"\" for the default)")
     if merged["icp_method"] not in ICP_METHODS:
         raise ValueError(f"icp_method {merged['icp_method']!r} is not one of {list(ICP_METHODS)}")
     _check_positive(merged, ("depth_scale", "depth_max", "depth_diff_max", "frame_rate",

@@ -30,7 +30,7 @@ from .refinement import refine_pose_graph
 from .registration import register_fragments
 from .scene import (SCENE_GLB, SCENE_MESH, SCENE_POINTS, TRAJECTORY_LOG, TRAJECTORY_TUM,
                     compose_frame_poses, integrate_scene, merge_fragments)
-from .state import RunState, check_out_folder, stage_key
+from .state import RunState, check_out_folder, remove_stale_temporaries, stage_key
 
 GLOBAL_POSE_GRAPH = "scene/global_registration.json"
 GLOBAL_POSE_GRAPH_OPTIMIZED = "scene/global_registration_optimized.json"
@@ -213,14 +213,14 @@ def reconstruct(input: str | Path, out: str | Path,
     `config` is a dict of reconstruction-system keys, a JSON file, or None for the defaults.
     Rerunning with the same arguments after an interruption resumes where it stopped.
     """
-    raw = dict(config or {}) if config is None or isinstance(config, Mapping) else \
-        read_config_file(config)
+    raw = read_config_file(config) if isinstance(config, (str, Path)) else dict(config or {})
     settings = validate_config(raw)
     out = Path(out)
     check_out_folder(out)
     source = discover_input(input, settings)
     check_backend(settings["global_registration"], settings)
     run = _Run(source, out, settings, progress)
+    stale = remove_stale_temporaries(out) if out.is_dir() else 0
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         if isinstance(source, RGBDSequence):
             run.stage("fragments", run.fragment_paths, lambda: make_fragments(run))
@@ -234,6 +234,7 @@ def reconstruct(input: str | Path, out: str | Path,
         "input": str(Path(input)), "input_kind": "rgbd" if isinstance(source, RGBDSequence)
         else "fragments", "config": settings, "ignored_config_keys": unused_open3d_keys(raw),
         "intrinsic": getattr(source, "intrinsic_source", None),
+        "stale_temporary_files_removed": stale,
         "outputs": {"mesh": SCENE_MESH, "points": SCENE_POINTS, "glb": SCENE_GLB,
                     "trajectory_log": TRAJECTORY_LOG, "trajectory_tum": TRAJECTORY_TUM,
                     "pose_graphs": [GLOBAL_POSE_GRAPH, GLOBAL_POSE_GRAPH_OPTIMIZED,

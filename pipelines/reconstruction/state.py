@@ -53,3 +53,11 @@ def check_out_folder(out: Path) -> None:
     if out.is_dir() and any(out.iterdir()) and not (out / STATE_FOLDER).is_dir():
         raise ValueError(f"--out {out} is not empty and holds no earlier reconstruction; pass "
                          "a new or empty folder")
+
+
+def remove_stale_temporaries(out: Path) -> int:
+    """Delete temporary files a killed run left (`.<name>.<random>.tmp.<ext>`); count them."""
+    stale = [p for p in Path(out).rglob(".*.tmp*") if p.is_file()]
+    for path in stale:
+        path.unlink()
+    return len(stale)
