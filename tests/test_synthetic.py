@@ -23,6 +23,7 @@ from pipelines.synthetic import (Renderer, SynthConfig, build_scene, generate_da
                                  generate_scene, make_trajectory)
 from pipelines.synthetic.fragments import information_matrix
 from pipelines.synthetic.layout import CELL, LAYOUT_KINDS
+from pipelines.synthetic.noise import noisy_depth
 from pipelines.synthetic.trajectory import obstacle_mask
 
 SMALL = dict(width=160, height=120, frames=60, frames_per_fragment=15)
@@ -328,3 +329,33 @@ def test_layouts_keep_objects_apart_and_the_camera_clear(kind):
         assert 0.5 <= poses[:, 2, 3].min() and poses[:, 2, 3].max() <= 2.0
         np.testing.assert_allclose(poses[:, :3, :3] @ poses[:, :3, :3].transpose(0, 2, 1),
                                    np.broadcast_to(np.eye(3), (300, 3, 3)), atol=1e-9)
+
+
+def test_noise_model_grows_with_depth_and_drops_grazing_and_edge_pixels():
+    rng = np.random.default_rng(0)
+    ramp = np.linspace(-0.1, 0.1, 160, dtype=np.float32)[None].repeat(120, 0)  # spans steps
+    near, far = 1.0 + ramp, 3.0 + ramp
+    facing = np.ones((120, 160), np.float32)
+    error_near = noisy_depth(near, facing, rng, 0.4, 5.0) - near
+    error_far = noisy_depth(far, facing, rng, 0.4, 5.0) - far
+    assert np.abs(error_far).mean() > 5 * np.abs(error_near).mean() > 0  # ~ z^2
+    assert len(np.unique(noisy_depth(far, facing, rng, 0.4, 5.0))) < 20  # quantised
+    assert not noisy_depth(far, np.full_like(far, 0.05), rng, 0.4, 5.0).any()  # grazing
+    assert not noisy_depth(far * 2, facing, rng, 0.4, 5.0).any()  # beyond range
+    step = np.full((120, 160), 1.0, np.float32)
+    step[:, 80:] = 3.0
+    edge = noisy_depth(step, facing, rng, 0.4, 5.0)[:, 78:82]
+    assert (edge == 0).mean() > 0.3 and (noisy_depth(step, facing, rng, 0.4, 5.0)[:, :70] > 0).all()
+
+
+def test_long_trajectories_revisit_places():
+    """Loop closures for multiway registration: 1000 frames come back to earlier views."""
+    for index, kind in enumerate(LAYOUT_KINDS):
+        scene = build_scene(np.random.default_rng(index), kind)
+        renderer = Renderer(scene.mesh, scene.light, np.eye(3), 4, 3)
+        poses = make_trajectory(scene, renderer, 1000, 30.0, np.random.default_rng(index))
+        positions, forward = poses[::10, :3, 3], poses[::10, :3, 2]
+        near = np.linalg.norm(positions[:, None] - positions[None], axis=2) < 0.3
+        alike = forward @ forward.T > np.cos(np.radians(30))
+        apart = np.abs(np.subtract.outer(np.arange(100), np.arange(100))) >= 30  # >= 10 s
+        assert (near & alike & apart).any(), kind

@@ -10,6 +10,8 @@ Colour noise is i.i.d. Gaussian (sigma 2.5/255) per channel.
 """
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from scipy import ndimage
 
@@ -22,15 +24,20 @@ EDGE_DROP_PROBABILITY = 0.7
 COLOR_SIGMA = 2.5 / 255
 
 
-def _lateral_jitter(shape: tuple[int, int], rng: np.random.Generator
-                    ) -> tuple[np.ndarray, np.ndarray]:
-    """Row and column each pixel reads from: its nearest pixel after a Gaussian shift."""
+@functools.lru_cache(maxsize=4)
+def _pixel_grid(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    v, u = np.mgrid[0:shape[0], 0:shape[1]].astype(np.float32)
+    return v, u
+
+
+def _lateral_jitter(shape: tuple[int, int], rng: np.random.Generator) -> np.ndarray:
+    """Flat index of the pixel each pixel reads: its nearest pixel after a Gaussian shift."""
     h, w = shape
-    v, u = np.mgrid[0:h, 0:w]
-    shift = rng.standard_normal((2,) + shape, dtype=np.float32) * LATERAL_SIGMA_PX
+    v, u = _pixel_grid(shape)
+    shift = rng.standard_normal((2,) + shape, dtype=np.float32) * np.float32(LATERAL_SIGMA_PX)
     rows = np.clip(np.rint(v + shift[0]), 0, h - 1).astype(np.intp)
     cols = np.clip(np.rint(u + shift[1]), 0, w - 1).astype(np.intp)
-    return rows, cols
+    return rows * w + cols
 
 
 def _edge_mask(depth: np.ndarray) -> np.ndarray:
@@ -44,8 +51,8 @@ def _edge_mask(depth: np.ndarray) -> np.ndarray:
 def noisy_depth(depth: np.ndarray, incidence: np.ndarray, rng: np.random.Generator,
                 depth_min: float, depth_max: float) -> np.ndarray:
     """Depth in metres as a structured-light sensor would report it; 0 where missing."""
-    rows, cols = _lateral_jitter(depth.shape, rng)
-    z, cos_incidence = depth[rows, cols], incidence[rows, cols]
+    source = _lateral_jitter(depth.shape, rng)
+    z, cos_incidence = depth.ravel()[source], incidence.ravel()[source]
     valid = np.isfinite(z) & (z >= depth_min) & (z <= depth_max)
     z_cm = np.where(valid, z, np.float32(1.0)) * np.float32(100.0)
     disparity = DISPARITY_CONSTANT / z_cm + DISPARITY_SIGMA * rng.standard_normal(
@@ -55,8 +62,8 @@ def noisy_depth(depth: np.ndarray, incidence: np.ndarray, rng: np.random.Generat
     grazing = np.clip((GRAZING_START - cos_incidence) / (GRAZING_START - GRAZING_END), 0, 1)
     chance = rng.random((2,) + z.shape, dtype=np.float32)
     valid &= chance[0] >= grazing
-    valid &= ~(_edge_mask(depth)[rows, cols] & (chance[1] < EDGE_DROP_PROBABILITY))
-    return np.where(valid, out, 0.0).astype(np.float32)
+    valid &= ~(_edge_mask(depth).ravel()[source] & (chance[1] < EDGE_DROP_PROBABILITY))
+    return np.where(valid, out, 0.0).astype(np.float32).reshape(depth.shape)
 
 
 def noisy_color(color: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -3,8 +3,9 @@
 Rays go through the pixel centres of a pinhole camera with Open3D's conventions (pixel
 (u, v) looks along ((u - cx) / fx, (v - cy) / fy, 1) in the camera frame: x right, y down,
 z forward), with that unnormalised direction, so `t_hit` is the z-depth directly.
-Colour is each triangle's colour times a procedural texture of its material, with Lambert
-shading from one directional light plus ambient and a little view-dependent term.
+Colour is each triangle's colour with Lambert shading from one directional light plus
+ambient (computed once per triangle), times a procedural texture of its material and a
+little view-dependent term.
 """
 from __future__ import annotations
 
@@ -13,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from .primitives import FABRIC, STRIPES, TILES, WOOD, TriangleSoup
+from .primitives import FABRIC, PLAIN, STRIPES, TILES, WOOD, TriangleSoup
 
 WINDOW_COLOR = np.array([0.86, 0.91, 1.0], dtype=np.float32)  # the bright outside
 
@@ -69,14 +70,24 @@ class Renderer:
 
     def __init__(self, mesh: TriangleSoup, light: np.ndarray, intrinsic: np.ndarray,
                  width: int, height: int) -> None:
-        self.mesh, self.light = mesh, np.asarray(light, np.float32)
-        self.width, self.height = width, height
+        self.mesh, self.width, self.height = mesh, width, height
         self.scene = o3d.t.geometry.RaycastingScene()
         self.scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)),
                                  o3d.core.Tensor(mesh.triangles.astype(np.uint32)))
-        rays = pixel_rays(intrinsic, width, height)
-        self.rays = rays.astype(np.float32)
-        self.inverse_length = (1 / np.linalg.norm(rays, axis=1)).astype(np.float32)
+        self.inverse_length = (1 / np.linalg.norm(pixel_rays(intrinsic, width, height), axis=1)
+                               ).astype(np.float32)
+        # Open3D's ray generator samples pixel u at u + 0.5; its depth back-projection (and
+        # TSDF fusion) put pixel u at u. Shift the principal point to match the latter.
+        shifted = np.array(intrinsic, dtype=np.float64)
+        shifted[:2, 2] += 0.5
+        self.ray_intrinsic = o3d.core.Tensor(shifted)
+        # The directional light does not depend on the view: shade each triangle once.
+        a, b, c = (mesh.vertices[mesh.triangles[:, k]] for k in range(3))
+        normals = np.cross(b - a, c - a)
+        normals /= np.maximum(np.linalg.norm(normals, axis=1, keepdims=True), 1e-12)
+        lambert = np.abs(normals @ np.asarray(light, float))
+        self.lit = (mesh.colors * (0.45 + 0.55 * lambert)[:, None]).astype(np.float32)
+        self.textured = mesh.materials != PLAIN
 
     def first_hit(self, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
         """Ray parameter of the first surface along each ray (inf if none)."""
@@ -84,21 +95,22 @@ class Renderer:
         return self.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
 
     def render(self, pose: np.ndarray) -> RenderedFrame:
-        rotation, center = pose[:3, :3].astype(np.float32), pose[:3, 3].astype(np.float32)
-        rays = np.empty((len(self.rays), 6), np.float32)
-        rays[:, :3] = center
-        directions = rays[:, 3:]
-        np.matmul(self.rays, rotation.T, out=directions)
-        hit = self.scene.cast_rays(o3d.core.Tensor(rays))
-        depth = hit["t_hit"].numpy()
+        center = pose[:3, 3].astype(np.float32)
+        rays = self.scene.create_rays_pinhole(self.ray_intrinsic,
+                                              o3d.core.Tensor(np.linalg.inv(pose)),
+                                              self.width, self.height)
+        hit = self.scene.cast_rays(rays)
+        directions = rays.numpy().reshape(-1, 6)[:, 3:]
+        depth = hit["t_hit"].numpy().ravel()
         valid = np.isfinite(depth)
-        triangle = np.where(valid, hit["primitive_ids"].numpy(), 0)
-        normals = hit["primitive_normals"].numpy()
+        triangle = np.where(valid, hit["primitive_ids"].numpy().ravel(), 0)
+        normals = hit["primitive_normals"].numpy().reshape(-1, 3)
         incidence = np.abs(np.einsum("ij,ij->i", normals, directions)) * self.inverse_length
-        points = center + directions * np.where(valid, depth, 0)[:, None]
-        shade = 0.35 + 0.45 * np.abs(normals @ self.light) + 0.2 * incidence
-        shade *= _texture(points, self.mesh.materials[triangle])
-        color = self.mesh.colors[triangle] * shade[:, None]
+        factor = 0.8 + 0.2 * incidence  # a little brighter where seen head-on
+        textured = np.flatnonzero(valid & self.textured[triangle])
+        points = center + directions[textured] * depth[textured, None]
+        factor[textured] *= _texture(points, self.mesh.materials[triangle[textured]])
+        color = self.lit[triangle] * factor[:, None]
         color[~valid] = WINDOW_COLOR
         shape = (self.height, self.width)
         return RenderedFrame(depth.reshape(shape), np.clip(color, 0, 1).reshape(shape + (3,)),
