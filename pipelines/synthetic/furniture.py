@@ -76,7 +76,9 @@ class Placed:
 
 def _legs(w: float, d: float, h: float, thickness: float, inset: float, color,
           material: int, round_legs: bool) -> list[Part]:
+    """Four legs up to height h, reaching 5 mm into what they carry (no coplanar faces)."""
     x, y = w / 2 - inset - thickness / 2, d / 2 - inset - thickness / 2
+    h += 0.005
     if round_legs:
         return [Part("frustum", (sx * x, sy * y, 0), (thickness / 2, thickness / 2, h), color,
                      material) for sx in (-1, 1) for sy in (-1, 1)]

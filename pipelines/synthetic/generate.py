@@ -1,6 +1,6 @@
 """Generate synthetic RGB-D scans with ground truth: one scene, or a dataset of scenes.
 
-Layout of a dataset folder OUT (see also `docs` in `pipelines/synthetic/__init__.py`):
+Layout of a dataset folder OUT:
 
     OUT/synth_config.json                 seed, settings, scene names (for --resume)
     OUT/<scene>/color/000000.png ...      8-bit RGB            (Open3D reconstruction system

@@ -249,18 +249,21 @@ def build_wall(builder: MeshBuilder, wall: WallSegment, height: float,
                colors: dict[int, tuple], door_rgb: np.ndarray) -> None:
     """Solid pieces around the wall's openings; closed doors become a panel on each side."""
     half = WALL_THICKNESS / 2
+    # Walls reach into the walls they meet, but stop 2 mm short of their far face: an end
+    # face coplanar with another wall's face would z-fight (speckle) in the images.
+    reach = half - 0.002
     holes = sorted((o for o in wall.openings if o.kind != "closed_door"), key=lambda o: o.start)
-    cursor = wall.start - half
+    cursor = wall.start - reach
     for hole in holes:
         _wall_box(builder, wall, cursor, hole.start, 0.0, height, colors)
         if hole.z0 > 0:
             _wall_box(builder, wall, hole.start, hole.end, 0.0, hole.z0, colors)
         _wall_box(builder, wall, hole.start, hole.end, hole.z1, height, colors)
         cursor = hole.end
-    _wall_box(builder, wall, cursor, wall.end + half, 0.0, height, colors)
+    _wall_box(builder, wall, cursor, wall.end + reach, 0.0, height, colors)
     for door in (o for o in wall.openings if o.kind == "closed_door"):
         inside_sign = 1 if wall.room_high != OUTSIDE else -1
-        mid, offset = (door.start + door.end) / 2, wall.coord + inside_sign * (half + 0.015)
+        mid, offset = (door.start + door.end) / 2, wall.coord + inside_sign * (half + 0.016)
         center = [offset, mid, door.z1 / 2] if wall.axis == "x" else [mid, offset, door.z1 / 2]
         size = ([0.03, door.end - door.start, door.z1] if wall.axis == "x"
                 else [door.end - door.start, 0.03, door.z1])
