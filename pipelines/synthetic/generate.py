@@ -93,7 +93,7 @@ def _render_scene(folder: Path, name: str, seed: int, index: int, config: SynthC
     per_fragment, count = config.frames_per_fragment, config.num_fragments
     fragments, fusion = [], None
     frames = tqdm(range(config.frames), desc=name, unit="frame",
-                  disable=not progress, leave=False)
+                  disable=None if progress else True, leave=False)  # None: only on a tty
     for k in frames:
         frame = renderer.render(poses[k])
         if config.noise:
@@ -252,7 +252,7 @@ def generate_dataset(out_dir: str | os.PathLike, scenes: int = 1, seed: int = 0,
     atomic_write_text(out_dir / MANIFEST, json.dumps(manifest, indent=1) + "\n")
     results = []
     for index, name in enumerate(tqdm(names, desc="scenes", unit="scene",
-                                      disable=not progress or scenes == 1)):
+                                      disable=None if progress and scenes > 1 else True)):
         folder = out_dir / name
         info_path = folder / SCENE_INFO
         if resume and info_path.is_file():
