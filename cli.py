@@ -4,6 +4,7 @@ from __future__ import annotations
 import click
 
 from pipelines.evaluation.cli import evaluate
+from pipelines.pairwise import register_command
 from pipelines.reconstruction.cli import reconstruct_command
 from pipelines.synthetic.cli import synth
 
@@ -13,6 +14,7 @@ def main() -> None:
     """GeoTransformer point cloud registration for Open3D users."""
 
 
+main.add_command(register_command)
 main.add_command(reconstruct_command)
 main.add_command(evaluate)
 main.add_command(synth)

@@ -22,6 +22,7 @@ from .inputs import (as_points, check_not_empty, drop_non_finite, limit_points, 
 from .model import GeoTransformer
 from .ops.pyramid import calibrate_neighbor_limits, stage_points
 from .registration.procrustes import weighted_procrustes
+from .registration.ransac import ransac_correspondences
 
 reg = o3d.pipelines.registration
 
@@ -43,7 +44,8 @@ class Correspondences:
     source_indices: np.ndarray         # (C,) int64
     target_indices: np.ndarray         # (C,) int64
     transformation: np.ndarray         # (4, 4) source -> target, from the chosen estimation
-    timings: dict = field(default_factory=dict)
+    timings: dict = field(default_factory=dict)   # seconds per step
+    counts: dict = field(default_factory=dict)    # points / superpoints seen by the network
 
     def as_vector2i(self) -> o3d.utility.Vector2iVector:
         """(source, target) index pairs, as Open3D's `correspondence_set` holds them."""
@@ -140,8 +142,11 @@ class GeoTransformerRegistration:
         if estimation != "lgr" and len(scores) >= 3:
             transform = _estimate(src_pts, ref_pts, scores, estimation, self.cfg.lgr.acceptance_radius / factor, seed)
         timings["estimation"] = time.perf_counter() - t0
+        counts = {"source_points": len(src.points), "target_points": len(ref.points),
+                  "source_superpoints": int(pyramid.lengths[-1][1]),
+                  "target_superpoints": int(pyramid.lengths[-1][0])}
         return Correspondences(src_pts, ref_pts, scores, _nearest_rows(src, src_pts),
-                               _nearest_rows(ref, ref_pts), transform, timings)
+                               _nearest_rows(ref, ref_pts), transform, timings, counts)
 
     def register(self, source, target, voxel_size: float | None = 0.025,
                  max_correspondence_distance: float | None = None, **kwargs) -> reg.RegistrationResult:
@@ -162,19 +167,11 @@ def _nearest_rows(prepared: _Prepared, points: np.ndarray) -> np.ndarray:
 
 def _estimate(src: np.ndarray, ref: np.ndarray, scores: np.ndarray, estimation: str,
               distance: float, seed: int) -> np.ndarray:
-    """Weighted SVD on all correspondences, or Open3D RANSAC on them (paper Table 1)."""
+    """Weighted SVD on all correspondences, or RANSAC on them (paper Table 1)."""
+    src_t, ref_t = torch.from_numpy(src), torch.from_numpy(ref)
     if estimation == "svd":
-        return weighted_procrustes(torch.from_numpy(src), torch.from_numpy(ref),
-                                   torch.from_numpy(scores)).numpy()
-    o3d.utility.random.seed(seed)
-    src_pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(src))
-    ref_pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ref))
-    pairs = o3d.utility.Vector2iVector(np.repeat(np.arange(len(src))[:, None], 2, 1).astype(np.int32))
-    result = reg.registration_ransac_based_on_correspondence(
-        src_pcd, ref_pcd, pairs, distance, reg.TransformationEstimationPointToPoint(False), 3,
-        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(distance)],
-        reg.RANSACConvergenceCriteria(50000, 0.999))
-    return np.asarray(result.transformation)
+        return weighted_procrustes(src_t, ref_t, torch.from_numpy(scores)).numpy()
+    return ransac_correspondences(src_t, ref_t, distance, seed=seed).numpy()
 
 
 def _legacy(cloud, name: str) -> o3d.geometry.PointCloud:

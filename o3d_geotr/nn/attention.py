@@ -14,8 +14,8 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
-# Budget for keeping an (N, N, d_t) embedding across the self-attention layers; above it the
-# embedding is rebuilt chunk by chunk in every layer (slower, bounded memory).
+# Budget for keeping (N, N, d_t) embedding rows across the self-attention layers; rows beyond
+# it are rebuilt chunk by chunk in every layer (slower, bounded memory).
 EMBEDDING_CACHE_BYTES = 768 * 2 ** 20
 
 
@@ -27,14 +27,15 @@ def _heads(x: torch.Tensor, num_heads: int) -> torch.Tensor:
 class GeometricBias:
     """Geometric attention logits u_hi . r_ij for all (h, i, j) from a row-block embedding maker.
 
-    Blocks of r are cached while they fit EMBEDDING_CACHE_BYTES, else rebuilt per call.
+    Row blocks of r are kept while they fit EMBEDDING_CACHE_BYTES (reused by every
+    self-attention layer); the blocks beyond it are rebuilt on each use.
     """
 
-    def __init__(self, num_points: int, make_rows: Callable[[slice], torch.Tensor], dim: int,
-                 chunk_rows: int, activation: Callable[[torch.Tensor], torch.Tensor] | None = None):
+    def __init__(self, num_points: int, make_rows: Callable[[slice], torch.Tensor], chunk_rows: int,
+                 activation: Callable[[torch.Tensor], torch.Tensor] | None = None):
         self.num_points, self.make_rows, self.chunk_rows = num_points, make_rows, chunk_rows
         self.activation = activation
-        self.cache_enabled = num_points * num_points * dim * 4 <= EMBEDDING_CACHE_BYTES
+        self.cached_bytes = 0
         self.blocks: dict[int, torch.Tensor] = {}
 
     def _block(self, start: int) -> torch.Tensor:
@@ -43,8 +44,10 @@ class GeometricBias:
             block = self.make_rows(slice(start, start + self.chunk_rows))
             if self.activation is not None:
                 block = self.activation(block)
-            if self.cache_enabled:
+            size = block.numel() * block.element_size()
+            if self.cached_bytes + size <= EMBEDDING_CACHE_BYTES:
                 self.blocks[start] = block
+                self.cached_bytes += size
         return block
 
     def logits(self, u: torch.Tensor) -> torch.Tensor:

@@ -61,7 +61,7 @@ class GeometricTransformer(nn.Module):
             emb = self.embedding(points)
             return self._activation(emb) if self.lite else emb
         _, _, make_rows = self.embedding.tabulated(points)
-        return GeometricBias(len(points), make_rows, self.in_proj.out_features, EMBEDDING_CHUNK_ROWS,
+        return GeometricBias(len(points), make_rows, EMBEDDING_CHUNK_ROWS,
                              self._activation if self.lite else None)
 
     def forward(self, ref_points: torch.Tensor, src_points: torch.Tensor, ref_feats: torch.Tensor,

@@ -57,7 +57,8 @@ def radius_neighbors(queries: np.ndarray, supports: np.ndarray, q_lengths: np.nd
     for b, (q, s) in enumerate(zip(_split(queries, q_lengths), _split(supports, s_lengths))):
         k = min(limit, len(s))
         _, idx = cKDTree(s.astype(np.float64)).query(
-            q.astype(np.float64), k=k, distance_upper_bound=float(radius) * (1 + 1e-5) + 1e-7)
+            q.astype(np.float64), k=k, distance_upper_bound=float(radius) * (1 + 1e-5) + 1e-7,
+            workers=-1)
         idx = idx.reshape(len(q), k)
         valid = idx < len(s)
         safe = np.where(valid, idx, 0)

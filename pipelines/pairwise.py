@@ -1,0 +1,119 @@
+"""`o3d-geotr register SOURCE TARGET`: one pairwise global registration from files.
+
+Reads PLY / PCD / XYZ / PTS (Open3D's readers) or NPY (an (N, 3) array), runs the chosen
+back-end, prints the 4x4 transform (source -> target, Open3D's convention), fitness, inlier
+RMSE and time, and optionally writes a JSON result and the aligned source (atomically).
+"""
+from __future__ import annotations
+
+import json
+import time
+import warnings
+from pathlib import Path
+
+import click
+import numpy as np
+import open3d as o3d
+
+from pipelines.io_formats import atomic_write_text
+from pipelines.reconstruction.atomic import write_with_open3d
+
+OPEN3D_CLOUD_SUFFIXES = {".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts"}
+BACKENDS = ("geotransformer", "fpfh-ransac", "fgr")
+
+
+class InputFileError(click.ClickException):
+    """A one-line error for an unusable input file; exit code 2 like a usage error."""
+    exit_code = 2
+
+
+def read_cloud(path: Path) -> o3d.geometry.PointCloud:
+    """A point cloud from PLY/PCD/XYZ/PTS or an (N, 3) .npy array, or InputFileError."""
+    suffix = path.suffix.lower()
+    if not path.is_file():
+        raise InputFileError(f"{path}: no such file")
+    if suffix == ".npy":
+        try:
+            points = np.load(path, allow_pickle=False)
+        except (ValueError, OSError) as err:
+            raise InputFileError(f"{path}: not a readable .npy array ({err})") from None
+        if points.ndim != 2 or points.shape[1] != 3 or points.dtype.kind not in "fiu":
+            raise InputFileError(f"{path}: expected an (N, 3) numeric array, got {points.dtype} {points.shape}")
+        return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points.astype(np.float64)))
+    if suffix not in OPEN3D_CLOUD_SUFFIXES:
+        raise InputFileError(f"{path}: unsupported format '{suffix}'; use one of "
+                             f"{', '.join(sorted(OPEN3D_CLOUD_SUFFIXES | {'.npy'}))}")
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        cloud = o3d.io.read_point_cloud(str(path))   # our message replaces Open3D's warning
+    if not cloud.has_points():
+        raise InputFileError(f"{path}: Open3D read no points (empty or corrupt file)")
+    return cloud
+
+
+def run_backend(backend: str, source, target, model: str | None, config: str, voxel_size: float,
+                scale: float | None, seed: int, device: str):
+    """The back-end's RegistrationResult for source -> target."""
+    if backend == "fpfh-ransac":
+        from o3d_geotr.baselines import registration_fpfh_ransac
+        return registration_fpfh_ransac(source, target, voxel_size=voxel_size, seed=seed)
+    if backend == "fgr":
+        from o3d_geotr.baselines import registration_fgr
+        return registration_fgr(source, target, voxel_size=voxel_size, seed=seed)
+    import o3d_geotr
+    registration = o3d_geotr.load_model(model, config=config, device=device)
+    return o3d_geotr.registration_geotransformer(source, target, model=registration,
+                                                 voxel_size=voxel_size, scale=scale, seed=seed)
+
+
+def result_dict(result, seconds: float, backend: str) -> dict:
+    return {"backend": backend, "transformation": np.asarray(result.transformation).tolist(),
+            "fitness": float(result.fitness), "inlier_rmse": float(result.inlier_rmse),
+            "correspondences": len(result.correspondence_set), "time_s": round(seconds, 4)}
+
+
+@click.command("register")
+@click.argument("source", type=click.Path(path_type=Path))
+@click.argument("target", type=click.Path(path_type=Path))
+@click.option("--backend", type=click.Choice(BACKENDS), default="geotransformer", show_default=True)
+@click.option("--model", "model", default=None,
+              help="GeoTransformer checkpoint path (default: the bundled weights).")
+@click.option("--config", default="3dmatch", show_default=True,
+              help="Model config of a released checkpoint: 3dmatch, kitti, modelnet (+ -lite).")
+@click.option("--voxel-size", type=float, default=None,
+              help="Voxel size in metres (default: the model's, 0.025; 0.05 for fpfh-ransac/fgr).")
+@click.option("--scale", type=float, default=None, help="Factor to metres, e.g. 0.001 for millimetres.")
+@click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--device", default="cpu", show_default=True)
+@click.option("--output", type=click.Path(path_type=Path), default=None, help="Write the result as JSON.")
+@click.option("--aligned", type=click.Path(path_type=Path), default=None,
+              help="Write the source transformed onto the target (PLY).")
+def register_command(source: Path, target: Path, backend: str, model: str | None, config: str,
+                     voxel_size: float | None, scale: float | None, seed: int, device: str,
+                     output: Path | None, aligned: Path | None) -> None:
+    """Register SOURCE onto TARGET; print the 4x4 transform (source -> target)."""
+    source_cloud, target_cloud = read_cloud(source), read_cloud(target)
+    if voxel_size is None:
+        voxel_size = 0.025 if backend == "geotransformer" else 0.05
+    start = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        try:
+            result = run_backend(backend, source_cloud, target_cloud, model, config, voxel_size,
+                                 scale, seed, device)
+        except ValueError as err:
+            raise InputFileError(str(err)) from None
+    seconds = time.perf_counter() - start
+    for warning in caught:
+        click.echo(f"warning: {warning.message}", err=True)
+    summary = result_dict(result, seconds, backend)
+    click.echo(np.array2string(np.asarray(result.transformation), precision=6, suppress_small=True))
+    click.echo(f"fitness {summary['fitness']:.4f}  inlier_rmse {summary['inlier_rmse']:.4f}  "
+               f"correspondences {summary['correspondences']}  time {seconds:.2f} s ({backend})")
+    if output is not None:
+        atomic_write_text(output, json.dumps(summary, indent=2) + "\n")
+    if aligned is not None:
+        moved = o3d.geometry.PointCloud(source_cloud).transform(np.asarray(result.transformation))
+        try:
+            write_with_open3d(aligned, lambda name: o3d.io.write_point_cloud(name, moved))
+        except OSError as err:
+            raise InputFileError(f"{aligned}: {err}") from None
