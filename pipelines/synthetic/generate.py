@@ -236,8 +236,10 @@ def generate_dataset(out_dir: str | os.PathLike, scenes: int = 1, seed: int = 0,
             if previous is None:
                 raise ValueError(f"cannot resume: {out_dir} has no {MANIFEST} of an earlier "
                                  "synth run; use an empty folder or --overwrite")
-            differing = [key for key in ("generator_version", "seed", "config")
+            differing = [key for key in ("generator_version", "seed")
                          if previous.get(key) != manifest[key]]
+            if SynthConfig.from_dict(previous.get("config", {})) != config:
+                differing.append("config")
             if differing:
                 raise ValueError(f"cannot resume: {out_dir / MANIFEST} has a different "
                                  f"{', '.join(differing)}; rerun with the same options or "

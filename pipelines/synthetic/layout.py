@@ -71,10 +71,6 @@ class FloorPlan:
     rects: list[tuple[Rect, int]]
     walls: list[WallSegment] = field(default_factory=list)
 
-    @property
-    def num_rooms(self) -> int:
-        return len({room for _, room in self.rects})
-
 
 def _snap(value: float) -> float:
     return round(value / (2 * CELL)) * 2 * CELL
