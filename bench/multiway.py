@@ -8,6 +8,8 @@ back-ends see identical fragments. Prints ATE (m) per sequence and back-end, wal
 stage (median of --repeats runs), loop closures kept / rejected / pruned, and whether
 geotransformer beat both classical back-ends. Back-ends that cannot run here (e.g.
 geotransformer without weights) are reported as unavailable, not skipped silently.
+Rerunning with the same --work resumes (each run folder is a resumable reconstruction);
+use a new --work for fresh timings.
 
     python bench/multiway.py --sequences 3 --frames 1000 --markdown
     python bench/multiway.py --input ../shared/data/rgbd_frames --gt odometry.log \
@@ -66,7 +68,6 @@ def run_backend(sequence: Path, gt: Path, backend: str, config: dict, work: Path
     report: dict = {}
     for repeat in range(repeats):
         out = work / "runs" / sequence.name / f"{backend}_{repeat}"
-        shutil.rmtree(out, ignore_errors=True)
         if (fragments_done / STATE_FOLDER / "fragments.json").is_file():
             share_fragments(fragments_done, out)
         start = time.perf_counter()

@@ -121,7 +121,7 @@ def toy_dataset(tmp_path_factory):
     scene = tmp_path_factory.mktemp("toy") / "toy-scene"
     scene.mkdir()
     base = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.load(DEMO_PAIR / "ref.npy")))
-    base = base.voxel_down_sample(0.03)
+    base = base.voxel_down_sample(0.05)
     rng = np.random.default_rng(0)
     lo, hi = base.get_min_bound(), base.get_max_bound()
     noise = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(

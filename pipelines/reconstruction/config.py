@@ -71,7 +71,7 @@ def _check_positive(config: Mapping[str, Any], keys: tuple[str, ...]) -> None:
 
 
 def validate_config(config: Mapping[str, Any]) -> dict[str, Any]:
-    """Return a normalised copy of `config` (aliases resolved) or raise ValueError naming the key."""
+    """A normalised copy of `config` (aliases resolved); ValueError naming a bad key."""
     ignored = unused_open3d_keys(config)
     unknown = sorted(set(config) - set(DEFAULT_CONFIG) - set(ignored))
     if unknown:

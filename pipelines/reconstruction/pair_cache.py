@@ -45,7 +45,8 @@ class PairCache:
     def key(self, kind: str, source: Path, target: Path, settings: dict[str, Any],
             init: np.ndarray | None = None) -> str:
         """Cache key for registering `source` onto `target`."""
-        question = {"version": CACHE_VERSION, "kind": kind, "source": digest_of(source), "target": digest_of(target),
+        question = {"version": CACHE_VERSION, "kind": kind, "source": digest_of(source),
+                    "target": digest_of(target),
                     "settings": settings,
                     "init": None if init is None else np.asarray(init).round(12).tolist()}
         return hashlib.sha256(json.dumps(question, sort_keys=True).encode()).hexdigest()

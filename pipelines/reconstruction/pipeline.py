@@ -75,7 +75,8 @@ class _Run:
         return tqdm(total=total, desc=description, unit="step", disable=not self.progress,
                     leave=False)
 
-    def stage(self, name: str, outputs: list[str | Path], work: Callable[[], dict[str, Any]]) -> None:
+    def stage(self, name: str, outputs: list[str | Path],
+              work: Callable[[], dict[str, Any]]) -> None:
         """Run `work` unless stage `name` is already done with the same key; record it."""
         self.key = stage_key(self.key, self.config, STAGE_SETTINGS[name])
         paths = [self.out / p for p in outputs]

@@ -68,7 +68,8 @@ def merge_fragments(clouds: Sequence[o3d.geometry.PointCloud], poses: Sequence[n
     merged = o3d.geometry.PointCloud()
     for cloud, pose in zip(clouds, poses):
         merged += o3d.geometry.PointCloud(cloud).transform(pose)
-    merged = canonical_point_cloud(merged.voxel_down_sample(config["tsdf_cubic_size"] / TSDF_RESOLUTION))
+    voxel = config["tsdf_cubic_size"] / TSDF_RESOLUTION
+    merged = canonical_point_cloud(merged.voxel_down_sample(voxel))
     write_point_cloud(out / SCENE_MESH, merged)
     write_point_cloud(out / SCENE_POINTS, merged)
     write_glb(out / SCENE_GLB, merged)
