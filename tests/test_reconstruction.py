@@ -16,7 +16,7 @@ import pytest
 
 from pipelines import reconstruct
 from pipelines.evaluation.trajectory import evaluate_trajectory_files
-from pipelines.io_formats import read_camera_poses_log
+from pipelines.io_formats import read_camera_poses_log, read_trajectory_log
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 FRAMES = SHARED / "data" / "rgbd_frames"
@@ -145,17 +145,25 @@ def test_resume_after_kill_gives_same_trajectory(run, tmp_path):
 
 
 def test_fragment_folder_input_skips_stage_one(run, tmp_path):
+    """Fragments 0, 2, 3 are the RGB-D run's; fragment 1 is a sphere, which matches nothing
+    in a room, so it is left out of the graph and the trajectory (entries 0, 2, 3)."""
     out, _ = run
     folder = tmp_path / "fragments"
     folder.mkdir()
-    for i in range(3):
-        shutil.copy(out / "fragments" / f"fragment_{i:03d}.ply", folder / f"cloud_bin_{i}.ply")
+    for i, k in ((0, 0), (2, 1), (3, 2)):
+        shutil.copy(out / "fragments" / f"fragment_{k:03d}.ply", folder / f"cloud_bin_{i}.ply")
+    sphere = o3d.geometry.TriangleMesh.create_sphere(radius=1.5, resolution=100)
+    o3d.io.write_point_cloud(str(folder / "cloud_bin_1.ply"),
+                             o3d.geometry.PointCloud(sphere.vertices))
     report = reconstruct(folder, tmp_path / "out", CONFIG)
     assert report["input_kind"] == "fragments" and "fragments" not in report["stages"]
-    poses = read_camera_poses_log(tmp_path / "out" / "scene" / "trajectory.log")
+    registration = report["stages"]["registration"]
+    assert registration["fragments_in_graph"] == [0, 2, 3]
+    assert registration["fragments_dropped"] == [str(folder / "cloud_bin_1.ply")]
+    entries = read_trajectory_log(tmp_path / "out" / "scene" / "trajectory.log")
+    assert [meta[0] for meta, _ in entries] == [0, 2, 3]
     rgbd = o3d.io.read_pose_graph(str(out / "scene" / "refined_registration_optimized.json"))
-    assert len(poses) == 3
-    for pose, node in zip(poses, rgbd.nodes):
+    for (_, pose), node in zip(entries, rgbd.nodes):
         assert np.linalg.norm(pose[:3, 3] - np.asarray(node.pose)[:3, 3]) < 0.02
     gltf = pygltflib.GLTF2.load_binary(str(tmp_path / "out" / "scene" / "scene.glb"))
     assert gltf.meshes[0].primitives[0].mode == pygltflib.POINTS

@@ -56,10 +56,12 @@ def reconstruct_command(input: Path | None, out: Path, config_path: Path | None,
         raise InputError(str(error)) from None
     registration = report["stages"]["registration"]
     resumed = [name for name, stage in report["stages"].items() if stage["resumed"]]
+    dropped = registration["fragments_dropped"]
     click.echo(f"{report['input_kind']} input {source}: "
                f"{registration['pairs']} pairs, {registration['odometry_edges']} odometry "
-               f"edges, loop closures {registration['loop_closures_kept']} kept / "
-               f"{registration['loop_closures_rejected']} rejected "
-               f"({registration['backend']}); resumed: {', '.join(resumed) or 'nothing'}")
+               f"edges, {registration['backend']} edges {registration['loop_closures_kept']} "
+               f"kept / {registration['loop_closures_rejected']} rejected; "
+               f"{len(dropped)} fragment(s) left out{': ' + ', '.join(dropped) if dropped else ''}"
+               f"; resumed: {', '.join(resumed) or 'nothing'}")
     click.echo(f"scene: {out / report['outputs']['mesh']}, {out / report['outputs']['glb']}, "
                f"{out / report['outputs']['trajectory_log']}; report: {out / REPORT}")

@@ -104,6 +104,11 @@ class _Run:
             self._clouds = [read_fragment(p) for p in self.fragment_paths]
         return self._clouds
 
+    @property
+    def graph_nodes(self) -> list[int]:
+        """Fragment index of each global pose-graph node (set by the registration stage)."""
+        return self.report["stages"]["registration"]["fragments_in_graph"]
+
 
 def _input_fingerprint(source: RGBDSequence | FragmentSet) -> dict[str, Any]:
     if isinstance(source, FragmentSet):
@@ -158,11 +163,15 @@ def register(run: _Run) -> dict[str, Any]:
     odometry_init = _odometry_between_fragments(run) if isinstance(run.source,
                                                                    RGBDSequence) else None
     with run.bar("registration", n * (n - 1) // 2) as bar:
-        pose_graph, edges = register_fragments(run.fragment_paths, run.clouds, run.config,
-                                               run.cache, odometry_init, lambda: bar.update())
+        pose_graph, edges, nodes = register_fragments(run.fragment_paths, run.clouds,
+                                                      run.config, run.cache, odometry_init,
+                                                      lambda: bar.update())
     write_pose_graph(run.out / GLOBAL_POSE_GRAPH, pose_graph)
     loops = [e for e in edges if e["kind"] != "odometry"]
     return {"backend": run.config["global_registration"], "pairs": len(edges),
+            "fragments_in_graph": nodes,
+            "fragments_dropped": [str(run.fragment_paths[i]) for i in range(n)
+                                  if i not in nodes],
             "odometry_edges": len(edges) - len(loops),
             "loop_closure_candidates": len(loops),
             "loop_closures_kept": sum(e["kept"] for e in loops),
@@ -187,8 +196,10 @@ def refine(run: _Run) -> dict[str, Any]:
     """Stage 4a-b: multi-scale ICP per kept edge, then the second optimisation."""
     optimized = read_pose_graph(run.out / GLOBAL_POSE_GRAPH_OPTIMIZED)
     with run.bar("refinement", len(optimized.edges)) as bar:
-        refined, diverged = refine_pose_graph(run.fragment_paths, run.clouds, optimized,
-                                              run.config, run.cache, lambda: bar.update())
+        refined, diverged = refine_pose_graph([run.fragment_paths[i] for i in run.graph_nodes],
+                                              [run.clouds[i] for i in run.graph_nodes],
+                                              optimized, run.config, run.cache,
+                                              lambda: bar.update())
     write_pose_graph(run.out / REFINED_POSE_GRAPH, refined)
     return {"edges_refined": len(refined.edges), "icp_kept_initial": diverged,
             **_optimize(run, REFINED_POSE_GRAPH, REFINED_POSE_GRAPH_OPTIMIZED)}
@@ -199,7 +210,8 @@ def integrate(run: _Run) -> dict[str, Any]:
     final = read_pose_graph(run.out / REFINED_POSE_GRAPH_OPTIMIZED)
     fragment_world = [np.asarray(node.pose) for node in final.nodes]
     if isinstance(run.source, FragmentSet):
-        return merge_fragments(run.clouds, fragment_world, run.config, run.out)
+        return merge_fragments([run.clouds[i] for i in run.graph_nodes], fragment_world,
+                               run.graph_nodes, run.config, run.out)
     frames_in_fragments = [fragment_poses(run.out, i) for i in range(len(fragment_world))]
     poses = compose_frame_poses(fragment_world, frames_in_fragments)
     with run.bar("scene", len(poses)) as bar:

@@ -79,11 +79,34 @@ def register_loop_closure_pair(paths: Sequence[Path],
     return {**record, "source": s, "target": t, "kind": kind, "kept": kept, "reason": reason}
 
 
-def chain_poses(n_nodes: int, edges: Sequence[dict[str, Any]],
-                paths: Sequence[Path]) -> list[np.ndarray]:
-    """Initial fragment-to-world poses by breadth-first search over kept edges from node 0."""
-    poses: dict[int, np.ndarray] = {0: np.identity(4)}
-    frontier = [0]
+def largest_component(n_nodes: int, edges: Sequence[dict[str, Any]]) -> list[int]:
+    """Nodes of the largest connected component of the kept edges (lowest index on ties)."""
+    neighbours: dict[int, set[int]] = {i: set() for i in range(n_nodes)}
+    for edge in edges:
+        if edge["kept"]:
+            neighbours[edge["source"]].add(edge["target"])
+            neighbours[edge["target"]].add(edge["source"])
+    best: list[int] = []
+    seen: set[int] = set()
+    for start in range(n_nodes):
+        if start in seen:
+            continue
+        component, frontier = {start}, [start]
+        while frontier:
+            for other in neighbours[frontier.pop()] - component:
+                component.add(other)
+                frontier.append(other)
+        seen |= component
+        if len(component) > len(best):
+            best = sorted(component)
+    return best
+
+
+def chain_poses(nodes: Sequence[int], edges: Sequence[dict[str, Any]]) -> list[np.ndarray]:
+    """Initial fragment-to-world poses of connected `nodes` by breadth-first search over the
+    kept edges from nodes[0], shortest (consecutive) edges first."""
+    poses: dict[int, np.ndarray] = {nodes[0]: np.identity(4)}
+    frontier = [nodes[0]]
     kept = sorted((e for e in edges if e["kept"]), key=lambda e: (e["target"] - e["source"],
                                                                     e["source"]))
     while frontier:
@@ -96,25 +119,22 @@ def chain_poses(n_nodes: int, edges: Sequence[dict[str, Any]],
             elif t == node and s not in poses:
                 poses[s] = poses[t] @ transformation
                 frontier.append(s)
-    missing = [i for i in range(n_nodes) if i not in poses]
-    if missing:
-        raise ValueError(f"fragment {paths[missing[0]]} could not be registered to any other "
-                         f"fragment ({len(missing)} fragment(s) unconnected): all its pairs "
-                         "failed the weak-edge rule; lower min_overlap_ratio or check the input")
-    return [poses[i] for i in range(n_nodes)]
+    return [poses[i] for i in nodes]
 
 
-def build_pose_graph(n_nodes: int, edges: Sequence[dict[str, Any]],
+def build_pose_graph(nodes: Sequence[int], edges: Sequence[dict[str, Any]],
                      poses: Sequence[np.ndarray]) -> reg.PoseGraph:
-    """Pose graph with the given node poses and the kept edges (loop closures uncertain)."""
+    """Pose graph of `nodes` (graph node k = fragment nodes[k]) with their kept edges;
+    loop closures are uncertain."""
+    index = {fragment: k for k, fragment in enumerate(nodes)}
     pose_graph = reg.PoseGraph()
     for pose in poses:
         pose_graph.nodes.append(reg.PoseGraphNode(np.asarray(pose)))
     for edge in edges:
-        if edge["kept"]:
+        if edge["kept"] and edge["source"] in index and edge["target"] in index:
             pose_graph.edges.append(reg.PoseGraphEdge(
-                edge["source"], edge["target"], edge["transformation"], edge["information"],
-                uncertain=edge["kind"] == "loop_closure"))
+                index[edge["source"]], index[edge["target"]], edge["transformation"],
+                edge["information"], uncertain=edge["kind"] == "loop_closure"))
     return pose_graph
 
 
@@ -127,11 +147,14 @@ def register_fragments(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Poin
                        config: Mapping[str, Any], cache: PairCache,
                        odometry_init: Callable[[int], np.ndarray] | None = None,
                        on_pair: Callable[[], None] = lambda: None) -> tuple[
-                           reg.PoseGraph, list[dict[str, Any]]]:
-    """Register all pairs; return the global pose graph and every edge with its verdict.
+                           reg.PoseGraph, list[dict[str, Any]], list[int]]:
+    """Register all pairs; return the global pose graph, every edge with its verdict, and
+    the fragments in the graph.
 
     `odometry_init(s)` gives the fragment s -> s + 1 initial guess from RGB-D odometry; without
-    it (fragment folders) consecutive pairs go to the back-end too.
+    it (fragment folders) consecutive pairs go to the back-end too. A fragment none of whose
+    pairs passes the weak-edge rule cannot be placed: the graph holds the largest connected
+    set of fragments (all of them for RGB-D input, which odometry edges connect).
     """
     edges = []
     for s, t in candidate_pairs(len(paths)):
@@ -141,5 +164,9 @@ def register_fragments(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Poin
         else:
             edges.append(register_loop_closure_pair(paths, clouds, s, t, config, cache))
         on_pair()
-    poses = chain_poses(len(paths), edges, paths)
-    return build_pose_graph(len(paths), edges, poses), edges
+    nodes = largest_component(len(paths), edges)
+    if len(nodes) < 2:
+        raise ValueError(f"no two of the {len(paths)} fragments in {paths[0].parent} could be "
+                         "registered (every pair failed the weak-edge rule); lower "
+                         "min_overlap_ratio, try another back-end or check the input")
+    return build_pose_graph(nodes, edges, chain_poses(nodes, edges)), edges, nodes

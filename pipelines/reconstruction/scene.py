@@ -13,7 +13,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import open3d as o3d
 
-from pipelines.io_formats import write_camera_poses_log
+from pipelines.io_formats import write_trajectory_log
 
 from .fragments import integrate_frames
 from .geometry_files import canonical_point_cloud, write_mesh, write_point_cloud
@@ -38,10 +38,14 @@ def compose_frame_poses(fragment_poses: Sequence[np.ndarray],
             for frame in frames]
 
 
-def write_trajectories(out: Path, poses: Sequence[np.ndarray], frame_rate: float) -> None:
-    """scene/trajectory.log (Redwood) and scene/trajectory_tum.txt (TUM, index / rate)."""
-    write_camera_poses_log(out / TRAJECTORY_LOG, np.asarray(poses))
-    write_tum(out / TRAJECTORY_TUM, [i / frame_rate for i in range(len(poses))], poses)
+def write_trajectories(out: Path, poses: Sequence[np.ndarray], frame_rate: float,
+                       indices: Sequence[int] | None = None) -> None:
+    """scene/trajectory.log (Redwood, entry `i i i+1` per pose) and scene/trajectory_tum.txt
+    (TUM, timestamp i / frame_rate); `indices` are the frame (or fragment) numbers i."""
+    indices = list(range(len(poses))) if indices is None else list(indices)
+    write_trajectory_log(out / TRAJECTORY_LOG, [((i, i, i + 1), np.asarray(pose))
+                                                for i, pose in zip(indices, poses)])
+    write_tum(out / TRAJECTORY_TUM, [i / frame_rate for i in indices], poses)
 
 
 def integrate_scene(sequence: RGBDSequence, poses: Sequence[np.ndarray],
@@ -63,8 +67,10 @@ def integrate_scene(sequence: RGBDSequence, poses: Sequence[np.ndarray],
 
 
 def merge_fragments(clouds: Sequence[o3d.geometry.PointCloud], poses: Sequence[np.ndarray],
-                    config: Mapping[str, Any], out: Path) -> dict[str, int]:
-    """Union of the posed fragments at the TSDF voxel size; write cloud, .glb, trajectories."""
+                    indices: Sequence[int], config: Mapping[str, Any],
+                    out: Path) -> dict[str, int]:
+    """Union of the posed fragments (numbers `indices`) at the TSDF voxel size; write cloud,
+    .glb and trajectories (one entry per placed fragment)."""
     merged = o3d.geometry.PointCloud()
     for cloud, pose in zip(clouds, poses):
         merged += o3d.geometry.PointCloud(cloud).transform(pose)
@@ -73,5 +79,5 @@ def merge_fragments(clouds: Sequence[o3d.geometry.PointCloud], poses: Sequence[n
     write_point_cloud(out / SCENE_MESH, merged)
     write_point_cloud(out / SCENE_POINTS, merged)
     write_glb(out / SCENE_GLB, merged)
-    write_trajectories(out, poses, config["frame_rate"])
+    write_trajectories(out, poses, config["frame_rate"], indices)
     return {"fragments": len(poses), "points": len(merged.points)}

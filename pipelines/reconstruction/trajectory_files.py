@@ -1,8 +1,8 @@
 """Camera trajectories on disk: Redwood .log (`pipelines.io_formats`) and TUM text files.
 
-Poses are camera-to-world 4x4 matrices. A Redwood .log stores them per frame index; a TUM
-file stores `timestamp tx ty tz qx qy qz qw` lines. Timestamps of a .log are frame index /
-frame rate, so both formats can be associated by time.
+Poses are camera-to-world 4x4 matrices. A Redwood .log stores them per frame index (its
+entries' first number); a TUM file stores `timestamp tx ty tz qx qy qz qw` lines.
+Timestamps of a .log are frame index / frame rate, so both formats associate by time.
 """
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from typing import Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipelines.io_formats import atomic_write_text, read_camera_poses_log
+from pipelines.io_formats import atomic_write_text, read_trajectory_log
 
 
 def write_tum(path: str | Path, timestamps: Sequence[float],
@@ -51,11 +51,17 @@ def read_tum(path: str | Path) -> tuple[np.ndarray, list[np.ndarray]]:
 
 def read_trajectory(path: str | Path, frame_rate: float = 30.0) -> tuple[np.ndarray,
                                                                          list[np.ndarray]]:
-    """Timestamps and poses of a .log (index / frame_rate) or TUM (.txt, .tum) trajectory."""
+    """Timestamps and poses of a .log or TUM (.txt, .tum) trajectory.
+
+    A .log entry `i j n` is frame i, timestamp i / frame_rate (Open3D writes `i i i+1`).
+    """
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"trajectory file {path} does not exist")
     if path.suffix.lower() == ".log":
-        poses = list(read_camera_poses_log(path))
-        return np.arange(len(poses)) / frame_rate, poses
+        entries = read_trajectory_log(path)
+        if not entries:
+            raise ValueError(f"{path} holds no poses")
+        return (np.array([meta[0] for meta, _ in entries], dtype=float) / frame_rate,
+                [np.asarray(matrix) for _, matrix in entries])
     return read_tum(path)
