@@ -38,8 +38,10 @@ REFINED_POSE_GRAPH = "scene/refined_registration.json"
 REFINED_POSE_GRAPH_OPTIMIZED = "scene/refined_registration_optimized.json"
 REPORT = "report.json"
 PAIR_CACHE = "cache/pairs"
-# Part of every stage key: bumped when a stage's results change for the same settings.
+# Part of every stage key: bumped when a stage's results change for the same settings
+# (a stage's key chains into all later stages, so those are redone too).
 PIPELINE_VERSION = "2"
+STAGE_VERSIONS = {"registration": 3}
 
 # The config keys each stage's result depends on (its resume key hashes them).
 STAGE_SETTINGS = {
@@ -78,7 +80,8 @@ class _Run:
     def stage(self, name: str, outputs: list[str | Path],
               work: Callable[[], dict[str, Any]]) -> None:
         """Run `work` unless stage `name` is already done with the same key; record it."""
-        self.key = stage_key(self.key, self.config, STAGE_SETTINGS[name])
+        self.key = stage_key(self.key, self.config, STAGE_SETTINGS[name],
+                             STAGE_VERSIONS.get(name))
         paths = [self.out / p for p in outputs]
         stored = self.state.done(name, self.key, paths)
         if stored is not None:

@@ -103,22 +103,25 @@ def largest_component(n_nodes: int, edges: Sequence[dict[str, Any]]) -> list[int
 
 
 def chain_poses(nodes: Sequence[int], edges: Sequence[dict[str, Any]]) -> list[np.ndarray]:
-    """Initial fragment-to-world poses of connected `nodes` by breadth-first search over the
-    kept edges from nodes[0], shortest (consecutive) edges first."""
+    """Initial fragment-to-world poses of connected `nodes` (nodes[0] at the origin).
+
+    A spanning tree grown one edge at a time, always taking the most trusted kept edge that
+    reaches a new node: odometry and consecutive edges first, then loop closures by
+    decreasing overlap. So an RGB-D sequence starts from its odometry chain and a wrong loop
+    closure cannot set an initial pose (global optimisation can then prune it).
+    """
+    def trust(edge: dict[str, Any]) -> tuple:
+        return (edge["target"] != edge["source"] + 1, -(edge.get("overlap") or 0.0),
+                edge["source"], edge["target"])
+    kept = sorted((e for e in edges if e["kept"]), key=trust)
     poses: dict[int, np.ndarray] = {nodes[0]: np.identity(4)}
-    frontier = [nodes[0]]
-    kept = sorted((e for e in edges if e["kept"]), key=lambda e: (e["target"] - e["source"],
-                                                                    e["source"]))
-    while frontier:
-        node = frontier.pop(0)
-        for edge in kept:
-            s, t, transformation = edge["source"], edge["target"], edge["transformation"]
-            if s == node and t not in poses:
-                poses[t] = poses[s] @ np.linalg.inv(transformation)
-                frontier.append(t)
-            elif t == node and s not in poses:
-                poses[s] = poses[t] @ transformation
-                frontier.append(s)
+    while len(poses) < len(nodes):
+        edge = next(e for e in kept if (e["source"] in poses) != (e["target"] in poses))
+        s, t, transformation = edge["source"], edge["target"], edge["transformation"]
+        if s in poses:
+            poses[t] = poses[s] @ np.linalg.inv(transformation)
+        else:
+            poses[s] = poses[t] @ transformation
     return [poses[i] for i in nodes]
 
 
