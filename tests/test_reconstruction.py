@@ -122,14 +122,16 @@ def test_changed_backend_keeps_fragments_and_redoes_registration(run, tmp_path):
     assert report["stages"]["registration"]["backend"] == "fgr"
 
 
-def test_resume_after_kill_gives_same_trajectory(run, tmp_path):
+@pytest.mark.parametrize("kill_when", ["fragments/fragment_000.json", ".state/fragments.json"])
+def test_resume_after_kill_gives_same_trajectory(run, tmp_path, kill_when):
+    """Killed while the first fragment is made, or after stage 1; the rerun ends the same."""
     out, _ = run
     killed = tmp_path / "killed"
     code = (f"import sys; sys.path.insert(0, {str(REPO)!r}); from pipelines import reconstruct; "
             f"reconstruct({str(FRAMES)!r}, {str(killed)!r}, {CONFIG!r})")
     process = subprocess.Popen([sys.executable, "-c", code])
     deadline = time.monotonic() + 120
-    while not (killed / ".state" / "fragments.json").exists():
+    while not (killed / kill_when).exists():
         assert process.poll() is None, "the run ended before it could be killed"
         assert time.monotonic() < deadline
         time.sleep(0.02)
@@ -137,7 +139,7 @@ def test_resume_after_kill_gives_same_trajectory(run, tmp_path):
     process.wait()
     assert not (killed / "scene" / "trajectory.log").exists(), "killed too late to test resume"
     report = reconstruct(FRAMES, killed, CONFIG)
-    assert report["stages"]["fragments"]["resumed"]
+    assert report["stages"]["fragments"]["resumed"] == (kill_when == ".state/fragments.json")
     assert ((killed / "scene" / "trajectory.log").read_bytes()
             == (out / "scene" / "trajectory.log").read_bytes())
     assert ((killed / "scene" / "integrated.ply").read_bytes()

@@ -237,6 +237,7 @@ def reconstruct(input: str | Path, out: str | Path,
     check_backend(settings["global_registration"], settings)
     run = _Run(source, out, settings, progress)
     stale = remove_stale_temporaries(out) if out.is_dir() else 0
+    run.state.claim()
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         if isinstance(source, RGBDSequence):
             run.stage("fragments", run.fragment_paths, lambda: make_fragments(run))

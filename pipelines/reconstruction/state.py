@@ -31,6 +31,11 @@ class RunState:
     def __init__(self, out: Path):
         self.folder = Path(out) / STATE_FOLDER
 
+    def claim(self) -> None:
+        """Mark the out folder as a reconstruction's before anything else is written, so
+        that a run killed at any point can be resumed (see `check_out_folder`)."""
+        self.folder.mkdir(parents=True, exist_ok=True)
+
     def done(self, name: str, key: str, outputs: Sequence[Path] = ()) -> dict[str, Any] | None:
         """The stored report if step `name` finished with `key` and its outputs exist."""
         try:
