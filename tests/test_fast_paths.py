@@ -195,3 +195,12 @@ def test_influence_cache_reuses_only_identical_kernels():
         for conv in convs:
             assert torch.equal(conv(feats, points, points, neighbors, cache), conv(feats, points, points, neighbors))
     assert len(cache.entries) == 2
+
+
+def test_group_norm_on_rows_equals_torch_group_norm():
+    from o3d_geotr.nn.blocks import GroupNorm
+    block = GroupNorm(8, 64)
+    randomise(block, 26)
+    x = torch.randn(500, 64, generator=torch.Generator().manual_seed(27)) * 3 + 1.5
+    expected = block.norm(x.T.unsqueeze(0)).squeeze(0).T
+    assert relative(block(x), expected) < TOL

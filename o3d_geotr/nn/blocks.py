@@ -8,14 +8,25 @@ from .kpconv import InfluenceCache, KPConv, gather_rows
 
 
 class GroupNorm(nn.Module):
-    """GroupNorm over the channels of an (N, C) feature matrix."""
+    """GroupNorm over the channels of an (N, C) feature matrix (parameters under `norm`).
+
+    Computed on the (N, C) layout directly (column sums, two-pass variance): the same
+    statistics as nn.GroupNorm on the (1, C, N) transpose without its two transposing copies.
+    """
 
     def __init__(self, num_groups: int, num_channels: int):
         super().__init__()
         self.norm = nn.GroupNorm(num_groups, num_channels)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.norm(x.transpose(0, 1).unsqueeze(0)).squeeze(0).transpose(0, 1)
+        groups = self.norm.num_groups
+        width = x.shape[1] // groups
+        count = x.shape[0] * width
+        mean = (x.sum(dim=0).view(groups, width).sum(dim=1) / count).repeat_interleave(width)
+        centered = x - mean
+        var = (centered * centered).sum(dim=0).view(groups, width).sum(dim=1) / count
+        scale = torch.rsqrt(var + self.norm.eps).repeat_interleave(width) * self.norm.weight
+        return torch.addcmul(self.norm.bias, centered, scale)
 
 
 class UnaryBlock(nn.Module):
