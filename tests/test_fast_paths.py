@@ -202,5 +202,6 @@ def test_group_norm_on_rows_equals_torch_group_norm():
     block = GroupNorm(8, 64)
     randomise(block, 26)
     x = torch.randn(500, 64, generator=torch.Generator().manual_seed(27)) * 3 + 1.5
-    expected = block.norm(x.T.unsqueeze(0)).squeeze(0).T
-    assert relative(block(x), expected) < TOL
+    with torch.no_grad():
+        expected = block.norm(x.T.unsqueeze(0)).squeeze(0).T
+        assert relative(block(x), expected) < TOL
