@@ -50,33 +50,27 @@ class NanoflannTree:
         values = self.points[self.vind[left:right], dim]
         return values.min(), values.max()
 
-    def _plane_split(self, left0: int, count: int, dim: int, cutval):
+    def _partition(self, left0: int, count: int, dim: int, goes_left, left: int) -> int:
+        """One sweep of nanoflann's planeSplit: move rows with goes_left(value) to the front."""
         ind, pts = self.vind, self.points
         get = lambda k: pts[ind[left0 + k], dim]  # noqa: E731
-        left, right = 0, count - 1
-        while True:
-            while left <= right and get(left) < cutval:
-                left += 1
-            while right and left <= right and get(right) >= cutval:
-                right -= 1
-            if left > right or not right:
-                break
-            ind[left0 + left], ind[left0 + right] = ind[left0 + right], ind[left0 + left]
-            left += 1
-            right -= 1
-        lim1 = left
         right = count - 1
         while True:
-            while left <= right and get(left) <= cutval:
+            while left <= right and goes_left(get(left)):
                 left += 1
-            while right and left <= right and get(right) > cutval:
+            while right and left <= right and not goes_left(get(right)):
                 right -= 1
             if left > right or not right:
                 break
             ind[left0 + left], ind[left0 + right] = ind[left0 + right], ind[left0 + left]
             left += 1
             right -= 1
-        return lim1, left
+        return left
+
+    def _plane_split(self, left0: int, count: int, dim: int, cutval):
+        lim1 = self._partition(left0, count, dim, lambda v: v < cutval, 0)
+        lim2 = self._partition(left0, count, dim, lambda v: v <= cutval, lim1)
+        return lim1, lim2
 
     def _divide(self, left: int, right: int, bbox: list, path: tuple) -> None:
         """Build the subtree of vind[left:right]; `path` is ((node, went to child2), ...)."""

@@ -61,45 +61,8 @@ class GeometricBias:
         return out
 
 
-class RPEMultiHeadAttention(nn.Module):
-    """Self-attention with geometric embedding logits (reference `RPEMultiHeadAttention`).
-
-    `proj_p` is the per-layer W^R of eq. 2; the lite model passes its shared projection instead.
-    """
-
-    def __init__(self, d_model: int, num_heads: int, has_projection: bool = True):
-        super().__init__()
-        if d_model % num_heads:
-            raise ValueError(f"d_model {d_model} is not divisible by num_heads {num_heads}")
-        self.d_model, self.num_heads = d_model, num_heads
-        self.proj_q = nn.Linear(d_model, d_model)
-        self.proj_k = nn.Linear(d_model, d_model)
-        self.proj_v = nn.Linear(d_model, d_model)
-        self.proj_p = nn.Linear(d_model, d_model) if has_projection else None
-
-    def forward(self, x: torch.Tensor, embedding, projection: nn.Linear | None = None) -> torch.Tensor:
-        """x: (N, d). `embedding` is an (N, N, d) tensor (straightforward path) or a GeometricBias."""
-        projection = projection if projection is not None else self.proj_p
-        h = self.num_heads
-        q, k, v = (_heads(proj(x), h) for proj in (self.proj_q, self.proj_k, self.proj_v))
-        scores_e = torch.matmul(q, k.transpose(1, 2))                       # (h, N, N)
-        if isinstance(embedding, torch.Tensor):
-            p = _heads(projection(embedding).reshape(-1, self.d_model), h)
-            p = p.reshape(h, x.shape[0], x.shape[0], -1)                    # (h, N, N, c)
-            scores_p = torch.einsum("hnc,hnmc->hnm", q, p)
-        else:
-            w = projection.weight.reshape(h, -1, self.d_model)              # (h, c, d)
-            u = torch.bmm(q, w)                                             # (h, N, d) = W_p^T q
-            scores_p = embedding.logits(u)
-            if projection.bias is not None:
-                scores_p = scores_p + torch.sum(q * projection.bias.reshape(h, 1, -1), dim=-1, keepdim=True)
-        scores = (scores_e + scores_p) / math.sqrt(self.d_model / h)
-        hidden = torch.matmul(F.softmax(scores, dim=-1), v)                 # (h, N, c)
-        return hidden.transpose(0, 1).reshape(x.shape[0], self.d_model)
-
-
 class MultiHeadAttention(nn.Module):
-    """Plain multi-head attention of queries onto another cloud's features."""
+    """Plain multi-head attention of queries onto another cloud's features (cross-attention)."""
 
     def __init__(self, d_model: int, num_heads: int):
         super().__init__()
@@ -110,12 +73,45 @@ class MultiHeadAttention(nn.Module):
         self.proj_k = nn.Linear(d_model, d_model)
         self.proj_v = nn.Linear(d_model, d_model)
 
+    def _attend(self, q: torch.Tensor, k: torch.Tensor, v: torch.Tensor,
+                extra_scores: torch.Tensor | float = 0.0) -> torch.Tensor:
+        """softmax((q k^T + extra) / sqrt(d_head)) v for (h, N, c) heads -> (N, d)."""
+        scores = (torch.matmul(q, k.transpose(1, 2)) + extra_scores) / math.sqrt(self.d_model / self.num_heads)
+        hidden = torch.matmul(F.softmax(scores, dim=-1), v)
+        return hidden.transpose(0, 1).reshape(q.shape[1], self.d_model)
+
     def forward(self, x: torch.Tensor, memory: torch.Tensor) -> torch.Tensor:
         h = self.num_heads
-        q, k, v = _heads(self.proj_q(x), h), _heads(self.proj_k(memory), h), _heads(self.proj_v(memory), h)
-        scores = torch.matmul(q, k.transpose(1, 2)) / math.sqrt(self.d_model / h)
-        hidden = torch.matmul(F.softmax(scores, dim=-1), v)
-        return hidden.transpose(0, 1).reshape(x.shape[0], self.d_model)
+        return self._attend(_heads(self.proj_q(x), h), _heads(self.proj_k(memory), h),
+                            _heads(self.proj_v(memory), h))
+
+
+class RPEMultiHeadAttention(MultiHeadAttention):
+    """Self-attention with geometric embedding logits (reference `RPEMultiHeadAttention`).
+
+    `proj_p` is the per-layer W^R of eq. 2; the lite model passes its shared projection instead.
+    """
+
+    def __init__(self, d_model: int, num_heads: int, has_projection: bool = True):
+        super().__init__(d_model, num_heads)
+        self.proj_p = nn.Linear(d_model, d_model) if has_projection else None
+
+    def forward(self, x: torch.Tensor, embedding, projection: nn.Linear | None = None) -> torch.Tensor:
+        """x: (N, d). `embedding` is an (N, N, d) tensor (straightforward path) or a GeometricBias."""
+        projection = projection if projection is not None else self.proj_p
+        h = self.num_heads
+        q, k, v = (_heads(proj(x), h) for proj in (self.proj_q, self.proj_k, self.proj_v))
+        if isinstance(embedding, torch.Tensor):
+            p = _heads(projection(embedding).reshape(-1, self.d_model), h)
+            p = p.reshape(h, x.shape[0], x.shape[0], -1)                    # (h, N, N, c)
+            scores_p = torch.einsum("hnc,hnmc->hnm", q, p)
+        else:
+            w = projection.weight.reshape(h, -1, self.d_model)              # (h, c, d)
+            u = torch.bmm(q, w)                                             # (h, N, d) = W_p^T q
+            scores_p = embedding.logits(u)
+            if projection.bias is not None:
+                scores_p = scores_p + torch.sum(q * projection.bias.reshape(h, 1, -1), dim=-1, keepdim=True)
+        return self._attend(q, k, v, scores_p)
 
 
 class AttentionLayer(nn.Module):
