@@ -5,7 +5,7 @@
 Pair: the real 3DMatch demo pair from ../shared (already voxelised at 2.5 cm), so GeoTransformer
 runs with voxel_size=None (pre-processing = pyramid) and FPFH + RANSAC with the tutorial's
 settings at 2.5 cm (100000 iterations, 0.999). Each method runs in its own fresh process
-(1 warm-up, then the median of --runs), which also reports its peak RSS. Then the same for
+(1 warm-up, then the median of --runs), which also reports its peak RSS. Then one run on
 synthetic clouds giving ~2000 superpoints per cloud. Weights: the bundled model if installed,
 else the reference's deterministic test weights (speed does not depend on the values).
 """
@@ -49,7 +49,7 @@ def load_registration():
     return o3d_geotr.load_model(golden_state_dict("3dmatch")), "golden test weights"
 
 
-def worker(method: str, pair: str, runs: int, threads: int) -> dict:
+def worker(method: str, pair: str, runs: int, threads: int, warmup: bool = True) -> dict:
     import open3d as o3d
     import torch
     torch.set_num_threads(threads)
@@ -70,7 +70,8 @@ def worker(method: str, pair: str, runs: int, threads: int) -> dict:
         def run():
             registration_fpfh_ransac(src_pcd, ref_pcd, voxel_size=0.025)
             return {}
-    run()  # warm-up
+    if warmup:
+        run()
     times, parts = [], []
     for _ in range(runs):
         start = time.perf_counter()
@@ -84,9 +85,9 @@ def worker(method: str, pair: str, runs: int, threads: int) -> dict:
     return info
 
 
-def measure(method: str, pair: str, runs: int, threads: int) -> dict:
+def measure(method: str, pair: str, runs: int, threads: int, warmup: bool = True) -> dict:
     out = subprocess.run([sys.executable, __file__, "--worker", method, "--pair", pair,
-                          "--runs", str(runs), "--threads", str(threads)],
+                          "--runs", str(runs), "--threads", str(threads)] + ([] if warmup else ["--no-warmup"]),
                          capture_output=True, text=True, check=True)
     return json.loads(out.stdout.strip().splitlines()[-1])
 
@@ -97,9 +98,10 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--worker", choices=["geotransformer", "fpfh-ransac"])
     parser.add_argument("--pair", choices=["demo", "large"], default="demo")
+    parser.add_argument("--no-warmup", action="store_true")
     args = parser.parse_args()
     if args.worker:
-        print(json.dumps(worker(args.worker, args.pair, args.runs, args.threads)))
+        print(json.dumps(worker(args.worker, args.pair, args.runs, args.threads, not args.no_warmup)))
         return
     geo = measure("geotransformer", "demo", args.runs, args.threads)
     fpfh = measure("fpfh-ransac", "demo", args.runs, args.threads)
@@ -108,9 +110,10 @@ def main() -> None:
           f"  parts {json.dumps({k: round(v, 3) for k, v in geo.get('median_parts_s', {}).items()})}")
     print(f"  FPFH + RANSAC (2.5 cm, 100000 it): {fpfh['median_s']:.3f} s  peak RSS {fpfh['peak_rss_gb']:.2f} GB")
     print(f"  ratio GeoTransformer / FPFH+RANSAC = {geo['median_s'] / fpfh['median_s']:.3f}")
-    large = measure("geotransformer", "large", max(1, args.runs // 2), args.threads)
-    print(f"large synthetic pair (~2000 superpoints per cloud, {large.get('superpoints')}): "
-          f"{large['median_s']:.2f} s  peak RSS {large['peak_rss_gb']:.2f} GB")
+    large = measure("geotransformer", "large", 1, args.threads, warmup=False)
+    print(f"large synthetic pair (superpoints source/target {large.get('superpoints')}), one run: "
+          f"{large['median_s']:.2f} s  peak RSS {large['peak_rss_gb']:.2f} GB  parts "
+          f"{json.dumps({k: round(v, 2) for k, v in large.get('median_parts_s', {}).items()})}")
 
 
 if __name__ == "__main__":
