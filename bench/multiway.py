@@ -156,7 +156,7 @@ def main() -> None:
                 check_backend(backend, load_config(None, {**config,
                                                           "global_registration": backend}))
             except (ValueError, OSError, ImportError) as error:
-                rows[backend] = {"unavailable": str(error).split(";")[0]}
+                rows[backend] = {"unavailable": str(error).split(":")[0]}
                 continue
             rows[backend] = run_backend(sequence, sequence / args.gt, backend, config,
                                         args.work, args.repeats)
