@@ -169,3 +169,19 @@ def test_register_command_bad_files_exit_2_with_one_line(tmp_path, content, name
     run = CliRunner().invoke(main, ["register", str(good), str(bad), "--backend", "fpfh-ransac"])
     assert run.exit_code == 2
     assert message in run.output and len(run.output.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("config,scale_up,voxel", [("kitti", 30.0, 0.3), ("modelnet", 1.0, 0.05),
+                                                   ("3dmatch-lite", 1.0, 0.025)])
+def test_every_config_registers_end_to_end(golden_state_dict, golden_vectors, config, scale_up, voxel):
+    """Five- and three-stage pyramids, the stage-0 fine level (ModelNet) and the lite model run,
+    with neighbour limits calibrated on the pair (no released limits for kitti / modelnet)."""
+    from o3d_geotr.model import GeoTransformer
+    g = golden_vectors("crop")
+    weights = (golden_state_dict(config) if config != "3dmatch-lite"
+               else GeoTransformer(o3d_geotr.get_config(config)).state_dict())
+    model = o3d_geotr.load_model(weights, config=config)
+    corr = model.match(g["src_points"] * scale_up, g["ref_points"] * scale_up, voxel_size=voxel)
+    assert np.all(np.isfinite(corr.transformation)) and len(corr.scores) > 0
+    assert len(model.neighbor_limits) == model.cfg.num_stages
+    assert min(corr.counts["source_superpoints"], corr.counts["target_superpoints"]) >= 4

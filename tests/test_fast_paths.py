@@ -205,3 +205,14 @@ def test_group_norm_on_rows_equals_torch_group_norm():
     with torch.no_grad():
         expected = block.norm(x.T.unsqueeze(0)).squeeze(0).T
         assert relative(block(x), expected) < TOL
+
+
+def test_radius_neighbours_of_a_batch_with_a_cloud_smaller_than_the_limit():
+    from o3d_geotr.ops.pyramid import radius_neighbors
+    big, small = cloud(300, 28, 0.5).numpy(), cloud(20, 29, 0.5).numpy()
+    points, lengths = np.concatenate([big, small]), np.array([300, 20])
+    table = radius_neighbors(points, points, lengths, lengths, radius=10.0, limit=50)
+    assert table.shape == (320, 50)
+    assert np.all(table[300:, 20:] == 320) and np.all(np.sort(table[300:, :20], 1) == np.arange(300, 320))
+    d2 = ((points[:, None] - np.concatenate([points, [[np.inf] * 3]])[table]) ** 2).sum(-1)
+    assert np.all(np.diff(d2[:300], axis=1) >= 0)     # sorted by distance

@@ -71,7 +71,10 @@ def radius_neighbors(queries: np.ndarray, supports: np.ndarray, q_lengths: np.nd
         blocks.append(idx)
         counts.append(valid.sum(axis=1))
     width = max(int(max((c.max() if len(c) else 0) for c in counts)), 0)
-    return np.concatenate([blk[:, :width] for blk in blocks], axis=0)
+    # A cloud smaller than `limit` gives a narrower block: pad it to the common width.
+    blocks = [np.pad(blk[:, :width], ((0, 0), (0, max(0, width - blk.shape[1]))), constant_values=pad)
+              for blk in blocks]
+    return np.concatenate(blocks, axis=0)
 
 
 @dataclass
