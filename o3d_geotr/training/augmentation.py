@@ -1,0 +1,47 @@
+"""Training augmentation of the reference (PREDATOR's): a random rotation of one of the two
+clouds, folded into the gt transform, uniform noise, and a random point limit."""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    rotation: bool = True            # rotate ref or src (coin flip) by a random rotation
+    noise: float = 0.005             # per-coordinate uniform noise in [-noise/2, noise/2], metres
+    point_limit: int | None = 30000  # random subset of at most this many points per cloud
+
+
+def limit_points(points: np.ndarray, limit: int | None, rng: np.random.Generator) -> np.ndarray:
+    """At most `limit` random rows (the reference's permutation subset)."""
+    if limit is None or len(points) <= limit:
+        return points
+    return points[rng.permutation(len(points))[:limit]]
+
+
+def random_rotation(rng: np.random.Generator) -> np.ndarray:
+    """The reference's `random_sample_rotation`: zyx Euler angles uniform in [0, 2 pi)."""
+    return Rotation.from_euler("zyx", rng.random(3) * 2 * np.pi).as_matrix()
+
+
+def augment_pair(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, cfg: AugmentConfig,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(ref, src, transform src -> ref) after augmentation; the transform stays exact."""
+    ref = limit_points(ref, cfg.point_limit, rng)
+    src = limit_points(src, cfg.point_limit, rng)
+    rotation, translation = transform[:3, :3], transform[:3, 3]
+    if cfg.rotation:
+        turn = random_rotation(rng)
+        if rng.random() > 0.5:
+            ref, rotation, translation = ref @ turn.T, turn @ rotation, turn @ translation
+        else:
+            src, rotation = src @ turn.T, rotation @ turn.T
+    if cfg.noise > 0:
+        ref = ref + (rng.random(ref.shape) - 0.5) * cfg.noise
+        src = src + (rng.random(src.shape) - 0.5) * cfg.noise
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = rotation, translation
+    return ref, src, out

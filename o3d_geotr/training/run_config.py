@@ -1,0 +1,102 @@
+"""What a training run is: the model config, the training settings, the data; saved as
+RUN_DIR/config.json so a run folder says how it was made and `--resume` can check it."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..config import GeoTransformerConfig, config_from_dict, get_config
+from .augmentation import AugmentConfig
+from .losses import LossConfig
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    steps: int = 40000
+    learning_rate: float = 1e-4
+    weight_decay: float = 1e-6
+    lr_decay: float = 0.95           # learning rate x lr_decay every decay_steps (paper: per epoch)
+    decay_steps: int = 1000
+    grad_clip_norm: float = 10.0     # max gradient L2 norm
+    num_targets: int = 128           # N_g sampled gt superpoint pairs per training pair
+    checkpoint_every: int = 50       # steps
+    val_every: int = 500             # steps (0: never)
+    val_pairs: int = 32              # held-out pairs per validation
+    seed: int = 0
+    min_overlap: float = 0.1         # training pairs: min_overlap < overlap <= max_overlap
+    max_overlap: float = 1.0
+    input_voxel_size: float | None = None   # voxelise clouds at load (None: as stored)
+    augment: AugmentConfig = AugmentConfig()
+    loss: LossConfig = LossConfig()
+
+    def __post_init__(self) -> None:
+        for name in ("steps", "decay_steps", "num_targets", "checkpoint_every"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"{name} must be a positive integer, got {getattr(self, name)}")
+        if self.val_every < 0 or self.val_pairs < 0:
+            raise ValueError("val_every and val_pairs must be >= 0")
+        if not (self.learning_rate > 0 and 0 < self.lr_decay <= 1 and self.grad_clip_norm > 0):
+            raise ValueError("learning_rate and grad_clip_norm must be positive, 0 < lr_decay <= 1")
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    def replace(self, **changes) -> "TrainConfig":
+        return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
+
+
+def train_config_from_dict(data: dict) -> TrainConfig:
+    data = dict(data)
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = sorted(set(data) - known)
+    if unknown:
+        raise ValueError(f"unknown training settings: {', '.join(unknown)}")
+    try:
+        data["augment"] = AugmentConfig(**data.get("augment", {}))
+        data["loss"] = LossConfig(**data.get("loss", {}))
+        return TrainConfig(**data)
+    except TypeError as err:
+        raise ValueError(f"bad training settings: {err}") from None
+
+
+def check_model_config(cfg: GeoTransformerConfig) -> GeoTransformerConfig:
+    """Errors a model would only raise deep inside its first forward pass."""
+    expected = cfg.init_dim * 2 ** cfg.num_stages
+    if cfg.transformer_input_dim != expected:
+        raise ValueError(f"transformer_input_dim must be init_dim * 2^num_stages = {expected} "
+                         f"(the backbone's coarsest width), got {cfg.transformer_input_dim}")
+    if cfg.init_dim % cfg.group_norm:
+        raise ValueError(f"init_dim ({cfg.init_dim}) must be a multiple of group_norm "
+                         f"({cfg.group_norm})")
+    if cfg.hidden_dim % cfg.num_heads:
+        raise ValueError(f"hidden_dim ({cfg.hidden_dim}) must be a multiple of num_heads ({cfg.num_heads})")
+    return cfg
+
+
+def resolve_config(spec: str | os.PathLike) -> tuple[GeoTransformerConfig, dict]:
+    """`--config`: a named config (3dmatch, 3dmatch-lite, ...) or a JSON file holding either a
+    model config (`GeoTransformerConfig.to_dict()`, or {"base": NAME, ...overrides}) or a run
+    config {"model": ..., "training": {...}}. Returns (model config, training settings dict)."""
+    path = Path(spec)
+    if not (str(spec).endswith(".json") or path.is_file()):
+        return check_model_config(get_config(str(spec))), {}
+    if not path.is_file():
+        raise ValueError(f"config file not found: {path}")
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as err:
+        raise ValueError(f"{path} is not valid JSON ({err})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{path}: expected a JSON object")
+    training = data.get("training", {}) if "model" in data else {}
+    model = data["model"] if "model" in data else data
+    if isinstance(model, str):
+        model = {"base": model}
+    if "base" in model:
+        overrides = {k: v for k, v in model.items() if k != "base"}
+        base = get_config(model["base"]).to_dict()
+        model = {**base, **overrides, "name": overrides.get("name", base["name"])}
+    return check_model_config(config_from_dict(model)), training
