@@ -139,7 +139,9 @@ def main() -> None:
     parser.add_argument("--weights", default="", help="GeoTransformer weights")
     parser.add_argument("--config", default="{}", help="JSON of config overrides")
     parser.add_argument("--repeats", type=int, default=1, help="runs per back-end (timing)")
-    parser.add_argument("--work", type=Path, default=Path("bench_multiway"))
+    parser.add_argument("--work", type=Path,
+                        default=Path.home() / ".cache" / "o3d_geotr" / "bench_multiway",
+                        help="sequences and run folders (reused: runs resume)")
     parser.add_argument("--markdown", action="store_true")
     parser.add_argument("--output", type=Path, help="write all results as JSON")
     args = parser.parse_args()
