@@ -36,7 +36,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "voxel_size": 0.05,               # registration / ICP voxel, metres
     "global_registration": "geotransformer",
     "geotransformer_weights": "",     # (new) "" -> the package's default model
-    "min_overlap_ratio": 0.3,         # (new name; Open3D's fixed 0.3) weak-edge rule, see README
+    "min_overlap_ratio": 0.3,         # (new name; Open3D's fixed 0.3) weak-edge rule, registration.py
     "ransac_max_iteration": 100000,   # (new) FPFH+RANSAC budget (Open3D tutorial value)
     "ransac_confidence": 0.999,       # (new)
     # Stage 3: global optimisation and refinement
