@@ -158,3 +158,12 @@ def test_atomic_path_keeps_the_old_file_on_error(tmp_path):
             raise RuntimeError("crash")
     assert path.read_text() == "old"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["gt.log"]
+
+
+def test_atomic_writes_get_the_usual_file_mode(tmp_path):
+    import os
+    from pipelines.io_formats import atomic_write_text
+    atomic_write_text(tmp_path / "out.txt", "x")
+    mask = os.umask(0)
+    os.umask(mask)
+    assert (tmp_path / "out.txt").stat().st_mode & 0o777 == 0o666 & ~mask
