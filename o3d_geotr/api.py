@@ -20,7 +20,7 @@ from .config import GeoTransformerConfig, config_from_dict, get_config
 from .inputs import (as_points, check_not_empty, drop_non_finite, limit_points, voxel_downsample,
                      warn_if_wrong_units)
 from .model import GeoTransformer
-from .ops.pyramid import calibrate_neighbor_limits, stage_points
+from .ops.pyramid import calibrate_neighbor_limits
 from .registration.procrustes import weighted_procrustes
 from .registration.ransac import ransac_correspondences
 
@@ -93,19 +93,18 @@ class GeoTransformerRegistration:
                 raise ValueError(f"voxel_size must be positive (metres) or None, got {voxel_size}")
             model_points = voxel_downsample(model_points, voxel_size)
         model_points = limit_points(model_points, max_points, seed)
-        self._check_pyramid(model_points, name)
         return _Prepared(model_points.astype(np.float32), original, kept)
 
-    def _check_pyramid(self, points: np.ndarray, name: str) -> None:
-        stages, _ = stage_points(points.astype(np.float32), np.array([len(points)]),
-                                 self.cfg.num_stages, self.cfg.voxel_size)
+    def _check_superpoints(self, pyramid, sizes: dict[str, int]) -> None:
+        """ValueError when a cloud gives too few superpoints for the network."""
         coarse_voxel = self.cfg.voxel_size * 2 ** (self.cfg.num_stages - 1)
-        if len(stages[-1]) < self.min_superpoints:
-            raise ValueError(
-                f"{name} is too small for the {self.cfg.num_stages}-stage pyramid: its {len(points)} "
-                f"points give {len(stages[-1])} superpoints at the coarsest {coarse_voxel:g} m voxel, "
-                f"and at least {self.min_superpoints} are needed; the cloud must span at least "
-                f"{self.min_superpoints} cells of {coarse_voxel:g} m (check its units, or pass scale=)")
+        for (name, size), count in zip(sizes.items(), pyramid.lengths[-1]):
+            if count < self.min_superpoints:
+                raise ValueError(
+                    f"{name} is too small for the {self.cfg.num_stages}-stage pyramid: its {size} "
+                    f"points give {count} superpoints at the coarsest {coarse_voxel:g} m voxel, and "
+                    f"at least {self.min_superpoints} are needed; the cloud must span at least "
+                    f"{self.min_superpoints} cells of {coarse_voxel:g} m (check its units, or pass scale=)")
 
     def _limits(self, ref: np.ndarray, src: np.ndarray) -> list[int]:
         if self.neighbor_limits is None:
@@ -127,6 +126,7 @@ class GeoTransformerRegistration:
         src = self._prepare(source, "source", voxel_size, scale, max_points, seed)
         ref = self._prepare(target, "target", voxel_size, scale, max_points, seed)
         pyramid = self.model.pyramid(ref.points, src.points, self._limits(ref.points, src.points))
+        self._check_superpoints(pyramid, {"target": len(ref.points), "source": len(src.points)})
         timings["preprocess"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         with torch.no_grad():
