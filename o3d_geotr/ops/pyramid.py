@@ -42,13 +42,21 @@ def grid_subsample(points: np.ndarray, lengths: np.ndarray, voxel_size: float
     return np.concatenate(parts, axis=0), np.array([len(p) for p in parts], dtype=np.int64)
 
 
+def support_trees(supports: np.ndarray, s_lengths: np.ndarray) -> list[cKDTree]:
+    """One KD-tree per cloud of a stacked batch (reusable across searches on the same stage)."""
+    return [cKDTree(s.astype(np.float64)) for s in _split(supports, s_lengths)]
+
+
 def radius_neighbors(queries: np.ndarray, supports: np.ndarray, q_lengths: np.ndarray,
-                     s_lengths: np.ndarray, radius: float, limit: int) -> np.ndarray:
+                     s_lengths: np.ndarray, radius: float, limit: int,
+                     trees: list[cKDTree] | None = None) -> np.ndarray:
     """Neighbours of each query within its own cloud, strictly inside `radius`.
 
     Returns an (M, H) int64 table of indices into the stacked supports, sorted by distance,
     cut at `limit` (H = min(limit, largest neighbour count)), padded with len(supports).
+    `trees`: the supports' `support_trees`, if already built.
     """
+    trees = trees if trees is not None else support_trees(supports, s_lengths)
     radius32 = np.float32(radius)
     r2 = radius32 * radius32
     pad = len(supports)
@@ -56,7 +64,7 @@ def radius_neighbors(queries: np.ndarray, supports: np.ndarray, q_lengths: np.nd
     s_offsets = np.concatenate([[0], np.cumsum(s_lengths)])
     for b, (q, s) in enumerate(zip(_split(queries, q_lengths), _split(supports, s_lengths))):
         k = min(limit, len(s))
-        _, idx = cKDTree(s.astype(np.float64)).query(
+        _, idx = trees[b].query(
             q.astype(np.float64), k=k, distance_upper_bound=float(radius) * (1 + 1e-5) + 1e-7,
             workers=-1)
         idx = idx.reshape(len(q), k)
@@ -104,15 +112,16 @@ def build_pyramid(points: np.ndarray, lengths: np.ndarray, num_stages: int, voxe
     points = np.ascontiguousarray(points, dtype=np.float32)
     lengths = np.asarray(lengths, dtype=np.int64)
     points_list, lengths_list = stage_points(points, lengths, num_stages, voxel_size)
+    trees = [support_trees(p, n) for p, n in zip(points_list, lengths_list)]
     neighbors, subsampling, upsampling = [], [], []
     for i in range(num_stages):
         r = radius * 2 ** i
         cur, cur_len = points_list[i], lengths_list[i]
-        neighbors.append(radius_neighbors(cur, cur, cur_len, cur_len, r, neighbor_limits[i]))
+        neighbors.append(radius_neighbors(cur, cur, cur_len, cur_len, r, neighbor_limits[i], trees[i]))
         if i < num_stages - 1:
             sub, sub_len = points_list[i + 1], lengths_list[i + 1]
-            subsampling.append(radius_neighbors(sub, cur, sub_len, cur_len, r, neighbor_limits[i]))
-            upsampling.append(radius_neighbors(cur, sub, cur_len, sub_len, 2 * r, 1))
+            subsampling.append(radius_neighbors(sub, cur, sub_len, cur_len, r, neighbor_limits[i], trees[i]))
+            upsampling.append(radius_neighbors(cur, sub, cur_len, sub_len, 2 * r, 1, trees[i + 1]))
     return PointPyramid(points_list, lengths_list, neighbors, subsampling, upsampling)
 
 
