@@ -216,3 +216,12 @@ def test_radius_neighbours_of_a_batch_with_a_cloud_smaller_than_the_limit():
     assert np.all(table[300:, 20:] == 320) and np.all(np.sort(table[300:, :20], 1) == np.arange(300, 320))
     d2 = ((points[:, None] - np.concatenate([points, [[np.inf] * 3]])[table]) ** 2).sum(-1)
     assert np.all(np.diff(d2[:300], axis=1) >= 0)     # sorted by distance
+
+
+def test_running_maxpool_equals_max_over_gathered_neighbours():
+    from o3d_geotr.nn.blocks import maxpool
+    gen = torch.Generator().manual_seed(30)
+    feats = torch.randn(100, 16, generator=gen)
+    neighbors = torch.randint(0, 101, (40, 9), generator=gen)     # 100 = pad (zero features)
+    expected = kpconv.gather_rows(feats, neighbors).max(dim=1)[0]
+    assert torch.equal(maxpool(feats, neighbors), expected)

@@ -93,8 +93,17 @@ class ConvBlock(nn.Module):
 
 
 def maxpool(feats: torch.Tensor, neighbor_indices: torch.Tensor) -> torch.Tensor:
-    """Max over each row's neighbours (pads count as zero features, as in the reference)."""
-    return gather_rows(feats, neighbor_indices).max(dim=1)[0]
+    """Max over each row's neighbours (pads count as zero features, as in the reference).
+
+    A running maximum over the neighbour slots: the same values as max() over the gathered
+    (M, H, C) tensor, without materialising it.
+    """
+    padded = torch.cat([feats, feats.new_zeros(1, feats.shape[1])], dim=0)
+    slots = neighbor_indices.T.contiguous()
+    out = torch.index_select(padded, 0, slots[0])
+    for slot in slots[1:]:
+        out = torch.maximum(out, torch.index_select(padded, 0, slot))
+    return out
 
 
 def nearest_upsample(feats: torch.Tensor, upsample_indices: torch.Tensor) -> torch.Tensor:
