@@ -73,9 +73,13 @@ def radius_neighbors(queries: np.ndarray, supports: np.ndarray, q_lengths: np.nd
         diff = s[safe] - q[:, None, :]  # float32, the reference's distance arithmetic
         d2 = diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1] + diff[..., 2] * diff[..., 2]
         valid &= d2 < r2
-        # Boundary points dropped above sit at the end of each sorted row: re-pack rows.
-        order = np.argsort(~valid, axis=1, kind="stable")
-        idx = np.take_along_axis(np.where(valid, idx + s_offsets[b], pad), order, axis=1)
+        idx = np.where(valid, idx + s_offsets[b], pad)
+        # Points dropped by the float32 test sit at the end of their sorted row, except where
+        # float64 and float32 order two boundary points differently: re-pack those rows.
+        gaps = np.nonzero((valid[:, 1:] & ~valid[:, :-1]).any(axis=1))[0]
+        if len(gaps):
+            order = np.argsort(~valid[gaps], axis=1, kind="stable")
+            idx[gaps] = np.take_along_axis(idx[gaps], order, axis=1)
         blocks.append(idx)
         counts.append(valid.sum(axis=1))
     width = max(int(max((c.max() if len(c) else 0) for c in counts)), 0)
