@@ -179,3 +179,14 @@ class PairDataset:
         """The pair order of an epoch: a permutation fixed by (seed, epoch)."""
         rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(epoch, 1 << 30)))
         return rng.permutation(len(self.records))
+
+
+def open_pairs(data: str | os.PathLike, metadata: str | os.PathLike | None = None,
+               fragments_root: str | os.PathLike | None = None) -> list[PairRecord]:
+    """Pairs of a data folder: PREDATOR layout when a metadata .pkl is given, else the
+    3DMatch fragment layout (real or synthetic)."""
+    if not Path(data).is_dir():
+        raise ValueError(f"data folder not found: {data}")
+    if metadata is not None:
+        return predator_pairs(data, metadata)
+    return fragment_folder_pairs(data, fragments_root)

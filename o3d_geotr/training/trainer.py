@@ -1,7 +1,7 @@
 """The training loop: Adam with exponential decay, gradient clipping, checkpoints every N
 steps and on SIGINT/SIGTERM, exact resume, progress bar, periodic validation.
 
-Exact resume: the data order and augmentation of step s depend only on (seed, s), the
+Exact resume (bit for bit on CPU, where deterministic kernels are switched on): the data order and augmentation of step s depend only on (seed, s), the
 target sampling draws from a stream seeded by (seed, s), and the checkpoint holds the
 model, optimizer, global RNG states and history, so k steps + resume to 2k steps gives the
 same weights as 2k uninterrupted steps.
@@ -72,6 +72,17 @@ def stop_requests():
     finally:
         for sig, old in previous.items():
             signal.signal(sig, old)
+
+
+@contextmanager
+def deterministic_algorithms(enabled: bool):
+    """Deterministic kernels (CPU scatter-adds of the backward pass are not by default)."""
+    previous = torch.are_deterministic_algorithms_enabled()
+    torch.use_deterministic_algorithms(enabled or previous)
+    try:
+        yield
+    finally:
+        torch.use_deterministic_algorithms(previous)
 
 
 class Trainer:
@@ -207,7 +218,7 @@ class Trainer:
         bar = tqdm(total=self.cfg.steps, initial=self.step, desc="train", unit="pair",
                    disable=not self.progress, dynamic_ncols=True)
         started, done, recent = time.perf_counter(), 0, []
-        with stop_requests() as request:
+        with stop_requests() as request, deterministic_algorithms(self.device.type == "cpu"):
             while self.step < self.cfg.steps:
                 record = self.train_step()
                 self.step += 1

@@ -1,0 +1,326 @@
+"""Training: losses against brute force, targets, augmentation, data readers, the trainer
+(loss goes down, both 3DMatch configs train, exact resume, stop signal, CLI).
+
+Trainer tests run on two tiny generated synthetic scenes (160x120 px, 4 fragments each) with
+clouds cut to a few thousand points, so that each step takes about a second.
+"""
+from __future__ import annotations
+
+import json
+import math
+import os
+import pickle
+import signal
+import threading
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+from scipy.spatial import cKDTree
+
+from cli import main
+from conftest import require_shared
+from o3d_geotr import load_model
+from o3d_geotr.config import get_config
+from o3d_geotr.training.augmentation import AugmentConfig, augment_pair
+from o3d_geotr.training.datasets import (PairDataset, PairRecord, fragment_folder_pairs, predator_pairs,
+                                         read_points, select_overlap, split_scenes)
+from o3d_geotr.training.losses import (LossConfig, coarse_matching_loss, point_matching_labels,
+                                       point_matching_loss)
+from o3d_geotr.training.run_config import TrainConfig, resolve_config
+from o3d_geotr.training.targets import sample_node_targets
+from o3d_geotr.training.trainer import Trainer
+from pipelines.io_formats import read_gt_log
+from pipelines.synthetic import SynthConfig, generate_dataset
+
+TINY_SYNTH = SynthConfig(width=160, height=120, frames=60, frames_per_fragment=15)
+TINY_AUGMENT = AugmentConfig(point_limit=1500)
+
+
+# -- brute-force references ---------------------------------------------------------------
+def brute_circle_loss(ref_feats, src_feats, overlaps, cfg: LossConfig) -> float:
+    """The reference's weighted circle loss with plain loops over anchors."""
+    f_ref, f_src = ref_feats.tolist(), src_feats.tolist()
+    dist = [[math.sqrt(sum((a - b) ** 2 for a, b in zip(r, s))) for s in f_src] for r in f_ref]
+
+    def side(anchors, others, d, o):
+        values = []
+        for i in range(anchors):
+            pos = [j for j in range(others) if o(i, j) > cfg.positive_overlap]
+            neg = [j for j in range(others) if o(i, j) == 0]
+            if not pos or not neg:
+                continue
+            pos_terms = [cfg.log_scale * (d(i, j) - cfg.positive_margin)
+                         * max(d(i, j) - cfg.positive_optimal, 0) * math.sqrt(o(i, j)) for j in pos]
+            neg_terms = [cfg.log_scale * (cfg.negative_margin - d(i, j))
+                         * max(cfg.negative_optimal - d(i, j), 0) for j in neg]
+            # logsumexp over all others: masked entries contribute exp(0) each in the reference
+            pos_terms += [0.0] * (others - len(pos))
+            neg_terms += [0.0] * (others - len(neg))
+            lse = math.log(sum(math.exp(t) for t in pos_terms)) + math.log(sum(math.exp(t) for t in neg_terms))
+            values.append(math.log1p(math.exp(lse)) / cfg.log_scale)
+        return sum(values) / len(values)
+
+    n, m = len(f_ref), len(f_src)
+    rows = side(n, m, lambda i, j: dist[i][j], lambda i, j: overlaps[i][j])
+    cols = side(m, n, lambda i, j: dist[j][i], lambda i, j: overlaps[j][i])
+    return (rows + cols) / 2
+
+
+def _tiny_features(seed: int, n: int, m: int, dim: int = 4):
+    g = torch.Generator().manual_seed(seed)
+    ref = torch.nn.functional.normalize(torch.randn(n, dim, generator=g, dtype=torch.float64), dim=1)
+    src = torch.nn.functional.normalize(torch.randn(m, dim, generator=g, dtype=torch.float64), dim=1)
+    overlaps = torch.zeros(n, m, dtype=torch.float64)
+    overlaps[0, 0], overlaps[1, 1], overlaps[1, 2], overlaps[2, 3] = 0.8, 0.3, 0.05, 0.5
+    overlaps[3, 3] = 0.2
+    return ref, src, overlaps
+
+
+def test_circle_loss_equals_brute_force():
+    cfg = LossConfig()
+    for seed in range(3):
+        ref, src, overlaps = _tiny_features(seed, 5, 6)
+        indices = torch.nonzero(overlaps)
+        loss = coarse_matching_loss(ref, src, indices, overlaps[overlaps > 0], cfg)
+        assert float(loss) == pytest.approx(brute_circle_loss(ref, src, overlaps.tolist(), cfg), rel=1e-9)
+
+
+def test_circle_loss_gradient_pulls_positives_together():
+    ref, src, overlaps = _tiny_features(7, 5, 6, dim=8)
+    ref_raw, src_raw = ref.clone().requires_grad_(), src.clone().requires_grad_()
+    indices = torch.nonzero(overlaps)
+    positives = overlaps > 0.1
+
+    def positive_distances(a, b):
+        d = torch.cdist(torch.nn.functional.normalize(a, dim=1), torch.nn.functional.normalize(b, dim=1))
+        return d[positives]
+
+    before = positive_distances(ref_raw, src_raw).detach()
+    loss = coarse_matching_loss(torch.nn.functional.normalize(ref_raw, dim=1),
+                                torch.nn.functional.normalize(src_raw, dim=1),
+                                indices, overlaps[overlaps > 0])
+    loss.backward()
+    with torch.no_grad():
+        after = positive_distances(ref_raw - 0.05 * ref_raw.grad, src_raw - 0.05 * src_raw.grad)
+    assert bool((after < before).all()), (before, after)
+
+
+def test_point_matching_loss_equals_brute_force():
+    g = torch.Generator().manual_seed(3)
+    batch, k, radius = 3, 5, 0.3
+    ref_pts = torch.rand(batch, k, 3, generator=g, dtype=torch.float64)
+    src_pts = ref_pts + 0.2 * torch.randn(batch, k, 3, generator=g, dtype=torch.float64)
+    ref_masks = torch.rand(batch, k, generator=g) > 0.2
+    src_masks = torch.rand(batch, k, generator=g) > 0.2
+    transform = torch.eye(4, dtype=torch.float64)
+    transform[:3, 3] = torch.tensor([0.01, -0.02, 0.0])
+    scores = torch.log_softmax(torch.randn(batch, k + 1, k + 1, generator=g, dtype=torch.float64), -1)
+    labels = point_matching_labels(ref_pts, src_pts - transform[:3, 3], ref_masks, src_masks,
+                                   transform, radius)
+    terms = []
+    for b in range(batch):
+        matched_rows, matched_cols = set(), set()
+        for x in range(k):
+            for y in range(k):
+                if ref_masks[b, x] and src_masks[b, y] and \
+                        float(torch.sum((ref_pts[b, x] - src_pts[b, y]) ** 2)) < radius ** 2:
+                    terms.append(float(scores[b, x, y]))
+                    matched_rows.add(x)
+                    matched_cols.add(y)
+        terms += [float(scores[b, x, k]) for x in range(k) if ref_masks[b, x] and x not in matched_rows]
+        terms += [float(scores[b, k, y]) for y in range(k) if src_masks[b, y] and y not in matched_cols]
+    assert float(point_matching_loss(scores, labels)) == pytest.approx(-sum(terms) / len(terms), rel=1e-9)
+
+
+def test_target_sampler_threshold_limit_and_seed():
+    indices = torch.stack([torch.arange(300), torch.arange(300) % 7], dim=1)
+    overlaps = torch.linspace(0.0, 1.0, 300)
+    ref, src, ov = sample_node_targets(indices, overlaps, np.random.default_rng(4), 128, 0.1)
+    assert len(ref) == 128 and bool((ov > 0.1).all())
+    again = sample_node_targets(indices, overlaps, np.random.default_rng(4), 128, 0.1)
+    assert torch.equal(ref, again[0]) and torch.equal(src, again[1])
+    few = sample_node_targets(indices[:40], overlaps[:40], np.random.default_rng(4), 128, 0.1)
+    assert len(few[0]) == int((overlaps[:40] > 0.1).sum())
+
+
+def test_augmentation_keeps_the_transform_exact():
+    rng = np.random.default_rng(0)
+    src = rng.random((500, 3))
+    transform = np.eye(4)
+    transform[:3, :3] = np.linalg.qr(rng.normal(size=(3, 3)))[0] * np.sign(np.linalg.det(np.linalg.qr(rng.normal(size=(3, 3)))[0]))
+    transform[:3, :3] *= np.sign(np.linalg.det(transform[:3, :3]))
+    transform[:3, 3] = [0.3, -1.0, 2.0]
+    ref = src @ transform[:3, :3].T + transform[:3, 3]
+    for seed in range(4):   # both coin sides
+        aug_ref, aug_src, aug_t = augment_pair(ref, src, transform, AugmentConfig(noise=0.0, point_limit=None),
+                                               np.random.default_rng(seed))
+        np.testing.assert_allclose(aug_src @ aug_t[:3, :3].T + aug_t[:3, 3], aug_ref, atol=1e-9)
+        assert not np.allclose(aug_t, transform)
+    noisy = augment_pair(ref, src, transform, AugmentConfig(point_limit=100), np.random.default_rng(1))
+    assert len(noisy[0]) == len(noisy[1]) == 100
+
+
+# -- data -------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def synth_data(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("train_synth") / "data"
+    generate_dataset(folder, scenes=2, seed=3, config=TINY_SYNTH)
+    return folder
+
+
+def test_fragment_folder_pairs_map_src_onto_ref(synth_data):
+    records = fragment_folder_pairs(synth_data)
+    assert len(records) == 12 and len({r.scene for r in records}) == 2
+    record = records[0]
+    ref, src = read_points(record.ref_path), read_points(record.src_path)
+    moved = src @ record.transform[:3, :3].T + record.transform[:3, 3]
+    close = cKDTree(ref).query(moved)[0] < 0.0375
+    assert close.mean() > 0.5 * record.overlap
+    assert cKDTree(ref).query(src)[0].mean() > 2 * cKDTree(ref).query(moved)[0].mean()
+    train, val = split_scenes(records, 1)
+    assert {r.scene for r in val} == {max(r.scene for r in records)}
+    assert not {r.scene for r in train} & {r.scene for r in val}
+    assert all(0.9 < r.overlap <= 1 for r in select_overlap(records, 0.9))
+    with pytest.raises(ValueError, match="hold out 2 of 2 scenes"):
+        split_scenes(records, 2)
+
+
+def test_predator_metadata_matches_the_benchmark_gt_log():
+    meta = require_shared("data", "3dmatch_metadata", "3DMatch.pkl")
+    records = predator_pairs("/nonexistent", meta)
+    assert len(records) == 1623
+    gt = read_gt_log(require_shared("data", "3dmatch_benchmark", "3DMatch", "7-scenes-redkitchen",
+                                    "gt.log")).matrices
+    kitchen = [r for r in records if r.scene == "7-scenes-redkitchen"]
+    for record in kitchen[:5]:
+        i, j = (int(p.stem.split("_")[-1]) for p in (record.ref_path, record.src_path))
+        np.testing.assert_allclose(record.transform, gt[(i, j)], atol=1e-3)
+    assert str(records[0].ref_path).endswith("test/7-scenes-redkitchen/cloud_bin_0.pth")
+
+
+def test_predator_layout_reads_torch_saved_arrays(tmp_path):
+    rng = np.random.default_rng(0)
+    scene = tmp_path / "train" / "kitchen"
+    scene.mkdir(parents=True)
+    clouds = [rng.random((200, 3)).astype(np.float32) for _ in range(2)]
+    for i, cloud in enumerate(clouds):
+        torch.save(cloud, scene / f"cloud_bin_{i}.pth")
+    meta = [{"overlap": 0.5, "pcd0": "train/kitchen/cloud_bin_0.pth", "pcd1": "train/kitchen/cloud_bin_1.pth",
+             "rotation": np.eye(3), "translation": np.array([0.1, 0.0, 0.0]), "scene_name": "kitchen",
+             "frag_id0": 0, "frag_id1": 1}]
+    (tmp_path / "train.pkl").write_bytes(pickle.dumps(meta))
+    dataset = PairDataset(predator_pairs(tmp_path, tmp_path / "train.pkl"), AugmentConfig(point_limit=None))
+    pair = dataset.original(0)
+    np.testing.assert_array_equal(pair.ref_points, clouds[0])
+    assert pair.transform[0, 3] == pytest.approx(0.1)
+    assert dataset.sample(0, 0).ref_points.shape == (200, 3)
+    np.testing.assert_array_equal(dataset.sample(0, 3).src_points, dataset.sample(0, 3).src_points)
+    (tmp_path / "bad.pkl").write_bytes(pickle.dumps([{"pcd0": "x"}]))
+    with pytest.raises(ValueError, match="lacks pcd1"):
+        predator_pairs(tmp_path, tmp_path / "bad.pkl")
+
+
+# -- trainer ----------------------------------------------------------------------------
+def _trainer(synth_data, run_dir, config="3dmatch-lite", steps=4, **changes):
+    records = fragment_folder_pairs(synth_data)
+    train, val = split_scenes(records, 1)
+    cfg = TrainConfig(steps=steps, checkpoint_every=2, val_every=0, augment=TINY_AUGMENT, **changes)
+    trainer = Trainer(resolve_config(config)[0], cfg, PairDataset(train, cfg.augment),
+                      run_dir, PairDataset(val, cfg.augment), progress=False)
+    return trainer
+
+
+def test_few_steps_on_one_pair_lower_the_loss(synth_data, tmp_path):
+    """The same 2000-point pair, no augmentation: the loss falls within a few steps."""
+    record = fragment_folder_pairs(synth_data)[0]
+    rng = np.random.default_rng(0)
+    paths = []
+    for side, path in (("ref", record.ref_path), ("src", record.src_path)):
+        points = read_points(path)
+        paths.append(tmp_path / f"{side}.npy")
+        np.save(paths[-1], points[rng.permutation(len(points))[:2000]])
+    pair = PairRecord("tiny", paths[0], paths[1], record.transform, record.overlap)
+    cfg = TrainConfig(steps=8, checkpoint_every=100, val_every=0,
+                      augment=AugmentConfig(rotation=False, noise=0.0, point_limit=None))
+    trainer = Trainer(get_config("3dmatch-lite"), cfg, PairDataset([pair], cfg.augment),
+                      tmp_path / "run", progress=False)
+    trainer.start()
+    losses = [r["loss"] for r in trainer.run().history["train"]]
+    assert len(losses) == 8 and np.mean(losses[-3:]) < 0.9 * losses[0], losses
+
+
+@pytest.mark.parametrize("config", ["3dmatch", "3dmatch-lite"])
+def test_both_3dmatch_configs_train(synth_data, tmp_path, config):
+    trainer = _trainer(synth_data, tmp_path / "run", config, steps=2)
+    trainer.start()
+    result = trainer.run()
+    assert result.step == 2 and len(result.history["train"]) == 2
+    loaded = load_model(result.checkpoint)
+    assert loaded.cfg.name == config and loaded.cfg.lite == config.endswith("lite")
+    assert loaded.neighbor_limits == list(trainer.model_cfg.neighbor_limits)
+
+
+def test_resume_equals_an_uninterrupted_run(synth_data, tmp_path):
+    whole = _trainer(synth_data, tmp_path / "whole", steps=4)
+    whole.start()
+    whole.run()
+    first = _trainer(synth_data, tmp_path / "parts", steps=2)
+    first.start()
+    first.run()
+    second = _trainer(synth_data, tmp_path / "parts", steps=4)
+    second.resume()
+    assert second.step == 2
+    second.run()
+    for key, value in whole.model.state_dict().items():
+        assert torch.equal(value, second.model.state_dict()[key]), key
+    assert whole.history["train"] == second.history["train"]
+    with pytest.raises(ValueError, match="only --steps may change"):
+        _trainer(synth_data, tmp_path / "parts", steps=4, seed=5).resume()
+
+
+def test_stop_signal_checkpoints_and_resumes(synth_data, tmp_path):
+    trainer = _trainer(synth_data, tmp_path / "run", steps=1000)
+    trainer.start()
+    timer = threading.Timer(3.0, os.kill, (os.getpid(), signal.SIGINT))
+    timer.start()
+    try:
+        result = trainer.run()
+    finally:
+        timer.cancel()
+    assert result.interrupted and 0 < result.step < 1000
+    again = _trainer(synth_data, tmp_path / "run", steps=1000)
+    again.resume()
+    assert again.step == result.step
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_cli_trains_validates_and_resumes(synth_data, tmp_path):
+    run = tmp_path / "run"
+    args = ["train", "--config", "3dmatch-lite", "--data", str(synth_data), "--out", str(run),
+            "--steps", "2", "--val-every", "2", "--val-pairs", "1", "--point-limit", "2500",
+            "--quiet"]
+    result = CliRunner().invoke(main, args)
+    assert result.exit_code == 0, result.output
+    assert "PIR" in result.output and "FMR" in result.output and "RR" in result.output
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["model"]["name"] == "3dmatch-lite" and saved["training"]["augment"]["point_limit"] == 2500
+    assert saved["data"]["val_scenes_held_out"] == ["synth-001-room"]
+    again = CliRunner().invoke(main, ["train", "--out", str(run), "--resume", "--steps", "3", "--quiet"])
+    assert again.exit_code == 0, again.output
+    assert "done at step 3" in again.output
+    used = CliRunner().invoke(main, args)
+    assert used.exit_code == 2 and "--resume" in used.output
+
+
+@pytest.mark.parametrize("args,message", [
+    (["--config", "nope", "--data", "{data}"], "unknown model config"),
+    (["--config", "3dmatch", "--data", "{tmp}/missing"], "data folder not found"),
+    (["--config", "3dmatch", "--data", "{data}", "--val-scenes", "5"], "hold out 5"),
+    (["--resume"], "cannot resume"),
+])
+def test_cli_bad_input(synth_data, tmp_path, args, message):
+    args = [a.format(data=synth_data, tmp=tmp_path) for a in args]
+    result = CliRunner().invoke(main, ["train", "--out", str(tmp_path / "run"), *args])
+    assert result.exit_code == 2 and message in result.output, result.output
