@@ -99,6 +99,7 @@ def main() -> None:
     parser.add_argument("--worker", choices=["geotransformer", "fpfh-ransac"])
     parser.add_argument("--pair", choices=["demo", "large"], default="demo")
     parser.add_argument("--no-warmup", action="store_true")
+    parser.add_argument("--skip-large", action="store_true", help="only the demo pair")
     args = parser.parse_args()
     if args.worker:
         print(json.dumps(worker(args.worker, args.pair, args.runs, args.threads, not args.no_warmup)))
@@ -110,6 +111,8 @@ def main() -> None:
           f"  parts {json.dumps({k: round(v, 3) for k, v in geo.get('median_parts_s', {}).items()})}")
     print(f"  FPFH + RANSAC (2.5 cm, 100000 it): {fpfh['median_s']:.3f} s  peak RSS {fpfh['peak_rss_gb']:.2f} GB")
     print(f"  ratio GeoTransformer / FPFH+RANSAC = {geo['median_s'] / fpfh['median_s']:.3f}")
+    if args.skip_large:
+        return
     large = measure("geotransformer", "large", 1, args.threads, warmup=False)
     print(f"large synthetic pair (superpoints source/target {large.get('superpoints')}), one run: "
           f"{large['median_s']:.2f} s  peak RSS {large['peak_rss_gb']:.2f} GB  parts "
