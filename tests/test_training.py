@@ -38,6 +38,16 @@ TINY_SYNTH = SynthConfig(width=160, height=120, frames=60, frames_per_fragment=1
 TINY_AUGMENT = AugmentConfig(point_limit=1500)
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """One torch thread: on this shared 2-core machine two threads make the small training
+    steps ~10x slower (each parallel region waits for a descheduled thread)."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(previous)
+
+
 # -- brute-force references ---------------------------------------------------------------
 def brute_circle_loss(ref_feats, src_feats, overlaps, cfg: LossConfig) -> float:
     """The reference's weighted circle loss with plain loops over anchors."""

@@ -77,10 +77,13 @@ def _path(value: Path | None) -> str | None:
 @click.option("--min-overlap", type=float, default=None, help="Training pairs have overlap above this.")
 @click.option("--input-voxel-size", type=float, default=None,
               help="Voxelise clouds at load (metres), e.g. 0.05 for a 5 cm model.")
+@click.option("--threads", type=click.IntRange(min=1), default=None,
+              help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 def train_command(config_spec, data, run_dir, steps, device, resume, metadata, fragments, val_data,
                   val_metadata, val_scenes, synth_scenes, synth_seed, seed, checkpoint_every,
-                  val_every, val_pairs, point_limit, min_overlap, input_voxel_size, quiet) -> None:
+                  val_every, val_pairs, point_limit, min_overlap, input_voxel_size, threads,
+                  quiet) -> None:
     """Train GeoTransformer (paper losses, Adam, exact resume) into the run folder --out."""
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise click.UsageError("--device cuda asked for, but torch sees no CUDA GPU; use --device cpu")
@@ -88,6 +91,8 @@ def train_command(config_spec, data, run_dir, steps, device, resume, metadata, f
         torch_device = torch.device(device)
     except RuntimeError:
         raise click.UsageError(f"unknown --device {device!r}; use cpu or cuda") from None
+    if threads is not None:
+        torch.set_num_threads(threads)
     overrides = dict(steps=steps, seed=seed, checkpoint_every=checkpoint_every,
                      val_every=val_every, val_pairs=val_pairs, min_overlap=min_overlap,
                      input_voxel_size=input_voxel_size)

@@ -48,18 +48,24 @@ class TrainConfig:
         return dataclasses.replace(self, **{k: v for k, v in changes.items() if v is not None})
 
 
-def train_config_from_dict(data: dict) -> TrainConfig:
-    data = dict(data)
-    known = {f.name for f in dataclasses.fields(TrainConfig)}
-    unknown = sorted(set(data) - known)
+def _settings(cls, data: dict, what: str, **nested):
+    """`cls(**data)` with nested dataclass fields built from dicts; unknown keys are an error."""
+    if not isinstance(data, dict):
+        raise ValueError(f"{what} must be a JSON object, got {type(data).__name__}")
+    unknown = sorted(set(data) - {f.name for f in dataclasses.fields(cls)})
     if unknown:
-        raise ValueError(f"unknown training settings: {', '.join(unknown)}")
+        raise ValueError(f"unknown {what}: {', '.join(unknown)}")
+    values = {**data, **{key: _settings(sub, data.get(key, {}), f"{what} '{key}' keys")
+                         for key, sub in nested.items()}}
     try:
-        data["augment"] = AugmentConfig(**data.get("augment", {}))
-        data["loss"] = LossConfig(**data.get("loss", {}))
-        return TrainConfig(**data)
+        return cls(**values)
     except TypeError as err:
-        raise ValueError(f"bad training settings: {err}") from None
+        raise ValueError(f"bad {what}: {err}") from None
+
+
+def train_config_from_dict(data: dict) -> TrainConfig:
+    """Inverse of `TrainConfig.to_dict` (missing keys take their defaults)."""
+    return _settings(TrainConfig, data, "training settings", augment=AugmentConfig, loss=LossConfig)
 
 
 def check_model_config(cfg: GeoTransformerConfig) -> GeoTransformerConfig:
