@@ -22,7 +22,7 @@ from o3d_geotr.training.trainer import Trainer
 
 DEMO = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "demo_pair"
 NARROW = {"base": "3dmatch-lite", "name": "3dmatch-lite-narrow", "init_dim": 32,
-          "transformer_input_dim": 512, "hidden_dim": 128, "backbone_output_dim": 128}
+          "group_norm": 16, "transformer_input_dim": 512, "hidden_dim": 128, "backbone_output_dim": 128}
 VOXEL_5CM = {"base": "3dmatch-lite", "name": "3dmatch-lite-5cm", "voxel_size": 0.05,
              "sigma_d": 0.4, "matching_radius": 0.1}
 CANDIDATES = {"3dmatch": ("3dmatch", None), "3dmatch-lite": ("3dmatch-lite", None),

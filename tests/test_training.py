@@ -10,6 +10,7 @@ import json
 import math
 import os
 import pickle
+import shutil
 import signal
 import threading
 
@@ -307,8 +308,9 @@ def test_stop_signal_checkpoints_and_resumes(synth_data, tmp_path):
 
 
 def test_cli_trains_validates_and_resumes(synth_data, tmp_path):
-    run = tmp_path / "run"
-    args = ["train", "--config", "3dmatch-lite", "--data", str(synth_data), "--out", str(run),
+    run, data = tmp_path / "run", tmp_path / "data"
+    shutil.copytree(synth_data, data)
+    args = ["train", "--config", "3dmatch-lite", "--data", str(data), "--out", str(run),
             "--steps", "2", "--val-every", "2", "--val-pairs", "1", "--point-limit", "2500",
             "--quiet"]
     result = CliRunner().invoke(main, args)
@@ -322,6 +324,11 @@ def test_cli_trains_validates_and_resumes(synth_data, tmp_path):
     assert "done at step 3" in again.output
     used = CliRunner().invoke(main, args)
     assert used.exit_code == 2 and "--resume" in used.output
+    overlap_log = data / "synth-000-corridor" / "fragments" / "gt_overlap.log"
+    lines = overlap_log.read_text().splitlines()
+    overlap_log.write_text("\n".join(["0,1,0.0500"] + lines[1:]) + "\n")   # pair 0-1 leaves the band
+    changed = CliRunner().invoke(main, ["train", "--out", str(run), "--resume", "--steps", "4"])
+    assert changed.exit_code == 2 and "changed since the run started" in changed.output
 
 
 @pytest.mark.parametrize("args,message", [

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import json
 from pathlib import Path
 
@@ -14,9 +15,6 @@ from ..config import config_from_dict
 from .datasets import PairDataset, open_pairs, select_overlap, split_scenes
 from .run_config import TrainConfig, resolve_config, train_config_from_dict
 from .trainer import RUN_CONFIG, Trainer
-
-DATA_KEYS = ("data", "metadata", "fragments", "val_data", "val_metadata", "val_scenes")
-
 
 def _synthesize(data: Path, scenes: int, seed: int) -> None:
     """Generate the missing synthetic scenes into `data` (keeps the complete ones)."""
@@ -36,8 +34,13 @@ def _datasets(info: dict, cfg: TrainConfig) -> tuple[PairDataset, PairDataset | 
     else:
         train, val = split_scenes(records, info["val_scenes"])
     kwargs = dict(augment=cfg.augment, seed=cfg.seed, voxel_size=cfg.input_voxel_size)
+    names = "\n".join(r.name for r in train) + "\n--\n" + "\n".join(r.name for r in val)
     counts = {"train_pairs": len(train), "train_scenes": len({r.scene for r in train}),
-              "val_pairs": len(val), "val_scenes_held_out": sorted({r.scene for r in val})}
+              "val_pairs": len(val), "val_scenes_held_out": sorted({r.scene for r in val}),
+              "pairs_sha256": hashlib.sha256(names.encode()).hexdigest()}
+    if "pairs_sha256" in info and info["pairs_sha256"] != counts["pairs_sha256"]:
+        raise ValueError(f"the pairs in {info['data']} changed since the run started (scenes "
+                         "added or removed); resume needs the same data, or start a new run")
     return PairDataset(train, **kwargs), PairDataset(val, **kwargs) if val else None, counts
 
 

@@ -74,9 +74,9 @@ def check_model_config(cfg: GeoTransformerConfig) -> GeoTransformerConfig:
     if cfg.transformer_input_dim != expected:
         raise ValueError(f"transformer_input_dim must be init_dim * 2^num_stages = {expected} "
                          f"(the backbone's coarsest width), got {cfg.transformer_input_dim}")
-    if cfg.init_dim % cfg.group_norm:
-        raise ValueError(f"init_dim ({cfg.init_dim}) must be a multiple of group_norm "
-                         f"({cfg.group_norm})")
+    if (cfg.init_dim // 2) % cfg.group_norm:   # the first residual block's bottleneck width
+        raise ValueError(f"init_dim / 2 ({cfg.init_dim // 2}) must be a multiple of group_norm "
+                         f"({cfg.group_norm}); lower group_norm or raise init_dim")
     if cfg.hidden_dim % cfg.num_heads:
         raise ValueError(f"hidden_dim ({cfg.hidden_dim}) must be a multiple of num_heads ({cfg.num_heads})")
     return cfg

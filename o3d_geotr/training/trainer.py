@@ -29,7 +29,7 @@ from .datasets import PairDataset, RegistrationPair
 from .metrics import pair_metrics, summarize
 from .objective import inference_losses, training_losses
 from .run_config import TrainConfig, train_config_from_dict
-from .state import load_checkpoint, restore_rng_states, rng_states, save_checkpoint
+from .state import CHECKPOINT, load_checkpoint, restore_rng_states, rng_states, save_checkpoint
 from .targets import node_correspondences
 
 RUN_CONFIG = "config.json"
@@ -124,8 +124,9 @@ class Trainer:
                 "data": self.data_info}
 
     def start(self) -> None:
-        """A new run: refuse a used folder, calibrate neighbour limits, save config.json."""
-        if (self.run_dir / RUN_CONFIG).exists():
+        """A new run: refuse a run folder that has a checkpoint, calibrate neighbour limits,
+        write config.json and the step-0 checkpoint (so any run can be resumed)."""
+        if (self.run_dir / CHECKPOINT).exists():
             raise ValueError(f"{self.run_dir} already holds a training run; pass --resume to "
                              "continue it or choose another --out folder")
         self.run_dir.mkdir(parents=True, exist_ok=True)
@@ -133,6 +134,7 @@ class Trainer:
         self._build(self.model_cfg.replace(neighbor_limits=tuple(limits)))
         np.random.seed(self.cfg.seed)
         atomic_write_text(self.run_dir / RUN_CONFIG, json.dumps(self._run_config(), indent=1) + "\n")
+        self.save()
 
     def resume(self) -> None:
         """Continue from RUN_DIR/checkpoint.pth with the settings saved there."""
@@ -188,12 +190,14 @@ class Trainer:
 
     @torch.no_grad()
     def validate(self) -> dict:
-        """PIR, IR, FMR, RR (and eval-mode losses) on the first `val_pairs` held-out pairs."""
+        """PIR, IR, FMR, RR (and eval-mode losses) on `val_pairs` held-out pairs spread evenly
+        over the validation set (the same pairs every time)."""
         self.model.eval()
         per_pair, losses = [], []
         try:
-            for index in range(min(self.cfg.val_pairs, len(self.val))):
-                pair = self.val.original(index)
+            count = min(self.cfg.val_pairs, len(self.val))
+            for index in np.linspace(0, len(self.val) - 1, count).round().astype(int):
+                pair = self.val.original(int(index))
                 transform = torch.from_numpy(pair.transform).to(self.device)
                 pyramid = self._pyramid(pair)
                 out = self.model(pyramid)
