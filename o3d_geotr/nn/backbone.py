@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .blocks import ConvBlock, LastUnaryBlock, ResidualBlock, UnaryBlock, upsample_concat_linear
+from .blocks import ConvBlock, LastUnaryBlock, ResidualBlock, UnaryBlock
 from .kpconv import InfluenceCache
 
 
