@@ -1,0 +1,80 @@
+"""Registration recall of GeoTransformer vs Open3D FPFH + RANSAC on held-out synthetic pairs.
+
+    python bench/accuracy.py [--weights CHECKPOINT] [--scenes 12] [--seed 9000] [--data DIR]
+
+Generates (or reuses) held-out synthetic scenes with a seed the training data never uses,
+then runs the 3DMatch pair protocol (`pipelines.evaluation.pairs`) on the 3DMatch-like
+(> 30 % overlap) and 3DLoMatch-like (10-30 %) sets with both back-ends in one run:
+GeoTransformer (the bundled model, or --weights) and FPFH + RANSAC with the tutorial settings at
+5 cm. Prints the registration recall (RMSE < 0.2 m over non-consecutive pairs) of each, the
+pair counts per band, and whether the real 3DMatch demo pair in ../shared registers.
+"""
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import open3d as o3d
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared"
+BACKENDS = ("geotransformer", "fpfh-ransac")
+
+
+def held_out_scenes(folder: Path, scenes: int, seed: int) -> Path:
+    from pipelines.synthetic import generate_dataset
+    generate_dataset(folder, scenes=scenes, seed=seed, resume=folder.exists(), progress=True)
+    return folder
+
+
+def band_recall(folder: Path, band: str, config: dict) -> dict[str, tuple[int, float]]:
+    """(recall pairs, registration recall) of each back-end over all scenes of a band."""
+    from pipelines.evaluation.pairs import evaluate_pairs
+    table = evaluate_pairs(folder / band, BACKENDS, config, fragments_root=folder)["table"]
+    result = {}
+    for backend in BACKENDS:
+        rows = [row for scene, row in table[backend].items() if scene != "mean" and row["recall_pairs"]]
+        total = sum(int(row["recall_pairs"]) for row in rows)
+        registered = sum(row["registration_recall"] * row["recall_pairs"] for row in rows)
+        result[backend] = (total, registered / total if total else float("nan"))
+    return result
+
+
+def demo_pair_rmse(weights: str | None) -> float | None:
+    import o3d_geotr
+    from pipelines.evaluation.pairs import transformation_rmse
+    from pipelines.io_formats import read_gt_info
+    folder = SHARED / "data" / "demo_pair"
+    if not folder.is_dir():
+        return None
+    src, ref, gt = (np.load(folder / f) for f in ("src.npy", "ref.npy", "gt.npy"))
+    model = o3d_geotr.load_model(weights)
+    estimate = np.asarray(o3d_geotr.registration_geotransformer(src, ref, model=model).transformation)
+    info = read_gt_info(SHARED / "data" / "3dmatch_benchmark" / "3DMatch" / "7-scenes-redkitchen"
+                        / "gt.info").matrices[(0, 6)]
+    return transformation_rmse(estimate, gt, info)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--weights", default=None, help="GeoTransformer checkpoint (default: bundled)")
+    parser.add_argument("--scenes", type=int, default=12)
+    parser.add_argument("--seed", type=int, default=9000, help="held-out seed (training uses others)")
+    parser.add_argument("--data", type=Path, default=Path.home() / ".cache" / "o3d_geotr" / "heldout")
+    args = parser.parse_args()
+    config = {"voxel_size": 0.05, "seed": 0, "ransac_max_iteration": 100000,
+              "ransac_confidence": 0.999, "geotransformer_weights": args.weights or ""}
+    folder = held_out_scenes(args.data, args.scenes, args.seed)
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        for band in ("3DMatch", "3DLoMatch"):
+            recall = band_recall(folder, band, config)
+            print(f"{band:10s} recall pairs {recall['geotransformer'][0]:4d}  RR GeoTransformer "
+                  f"{recall['geotransformer'][1]:.3f}  RR FPFH+RANSAC 5 cm {recall['fpfh-ransac'][1]:.3f}")
+    rmse = demo_pair_rmse(args.weights)
+    if rmse is not None:
+        print(f"real 3DMatch demo pair: RMSE {rmse:.3f} m, registered: {rmse < 0.2}")
+
+
+if __name__ == "__main__":
+    main()
