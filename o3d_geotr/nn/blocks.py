@@ -4,7 +4,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from .kpconv import InfluenceCache, KPConv, gather_rows
+from .kpconv import InfluenceCache, KPConv, gather_rows, pad_zero_row
 
 
 class GroupNorm(nn.Module):
@@ -98,7 +98,7 @@ def maxpool(feats: torch.Tensor, neighbor_indices: torch.Tensor) -> torch.Tensor
     A running maximum over the neighbour slots: the same values as max() over the gathered
     (M, H, C) tensor, without materialising it.
     """
-    padded = torch.cat([feats, feats.new_zeros(1, feats.shape[1])], dim=0)
+    padded = pad_zero_row(feats)
     slots = neighbor_indices.T.contiguous()
     out = torch.index_select(padded, 0, slots[0])
     for slot in slots[1:]:

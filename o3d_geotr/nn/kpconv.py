@@ -10,10 +10,14 @@ from torch import nn
 KPCONV_CHUNK_ROWS = 4096
 
 
+def pad_zero_row(feats: torch.Tensor) -> torch.Tensor:
+    """`feats` with a zero row appended: the row neighbour tables' pad index points at."""
+    return torch.cat([feats, feats.new_zeros((1,) + feats.shape[1:])], dim=0)
+
+
 def gather_rows(feats: torch.Tensor, indices: torch.Tensor) -> torch.Tensor:
     """`feats[indices]` where index len(feats) (the pad) gives a zero row."""
-    padded = torch.cat([feats, feats.new_zeros((1,) + feats.shape[1:])], dim=0)
-    return padded[indices]
+    return pad_zero_row(feats)[indices]
 
 
 def kernel_influences(q_points: torch.Tensor, s_points: torch.Tensor, neighbor_indices: torch.Tensor,
