@@ -7,7 +7,7 @@ from pipelines.evaluation.cli import evaluate
 from pipelines.pairwise import register_command
 from pipelines.reconstruction.cli import reconstruct_command
 from pipelines.synthetic.cli import synth
-from o3d_geotr.training.cli import train_command
+from o3d_geotr.training.cli import export_command, train_command
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
@@ -20,6 +20,7 @@ main.add_command(reconstruct_command)
 main.add_command(evaluate)
 main.add_command(synth)
 main.add_command(train_command)
+main.add_command(export_command)
 
 if __name__ == "__main__":
     main()

@@ -28,6 +28,7 @@ reg = o3d.pipelines.registration
 
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "geotransformer_synth.pth"
 ESTIMATIONS = ("lgr", "svd", "ransac")
+MODEL_VOXEL = "auto"      # voxel_size default: the voxel the loaded model was trained at
 MIN_INPUT_POINTS = 16
 
 
@@ -77,6 +78,15 @@ class GeoTransformerRegistration:
         return self.cfg.angle_k + 1
 
     # -- pre-processing ---------------------------------------------------------------
+    def input_voxel_size(self, voxel_size: float | str | None) -> float | None:
+        """The input voxelisation in metres: "auto" -> the model's stage-0 voxel."""
+        if voxel_size == MODEL_VOXEL:
+            return self.cfg.voxel_size
+        if voxel_size is not None and not (isinstance(voxel_size, (int, float)) and voxel_size > 0):
+            raise ValueError(f"voxel_size must be positive (metres), None (points as given) or "
+                             f"'{MODEL_VOXEL}' (the model's {self.cfg.voxel_size:g} m), got {voxel_size!r}")
+        return voxel_size
+
     def _prepare(self, cloud, name: str, voxel_size: float | None, scale: float | None,
                  max_points: int | None, seed: int) -> _Prepared:
         points = as_points(cloud, name)
@@ -89,8 +99,6 @@ class GeoTransformerRegistration:
         if scale is None:
             warn_if_wrong_units(model_points, name, self.cfg.voxel_size)
         if voxel_size is not None:
-            if not voxel_size > 0:
-                raise ValueError(f"voxel_size must be positive (metres) or None, got {voxel_size}")
             model_points = voxel_downsample(model_points, voxel_size)
         model_points = limit_points(model_points, max_points, seed)
         return _Prepared(model_points.astype(np.float32), original, kept)
@@ -115,7 +123,7 @@ class GeoTransformerRegistration:
         return self.neighbor_limits
 
     # -- matching -----------------------------------------------------------------------
-    def match(self, source, target, voxel_size: float | None = 0.025, scale: float | None = None,
+    def match(self, source, target, voxel_size: float | str | None = MODEL_VOXEL, scale: float | None = None,
               max_points: int | None = 30000, estimation: str = "lgr", seed: int = 0
               ) -> Correspondences:
         """Correspondences and transformation (source -> target) for a pair of clouds."""
@@ -123,6 +131,7 @@ class GeoTransformerRegistration:
             raise ValueError(f"estimation must be one of {', '.join(ESTIMATIONS)}, got {estimation!r}")
         timings = {}
         t0 = time.perf_counter()
+        voxel_size = self.input_voxel_size(voxel_size)
         src = self._prepare(source, "source", voxel_size, scale, max_points, seed)
         ref = self._prepare(target, "target", voxel_size, scale, max_points, seed)
         pyramid = self.model.pyramid(ref.points, src.points, self._limits(ref.points, src.points))
@@ -148,9 +157,10 @@ class GeoTransformerRegistration:
         return Correspondences(src_pts, ref_pts, scores, _nearest_rows(src, src_pts),
                                _nearest_rows(ref, ref_pts), transform, timings, counts)
 
-    def register(self, source, target, voxel_size: float | None = 0.025,
+    def register(self, source, target, voxel_size: float | str | None = MODEL_VOXEL,
                  max_correspondence_distance: float | None = None, **kwargs) -> reg.RegistrationResult:
         """`RegistrationResult` (source -> target) evaluated on the caller's clouds."""
+        voxel_size = self.input_voxel_size(voxel_size)
         corr = self.match(source, target, voxel_size=voxel_size, **kwargs)
         scale = kwargs.get("scale") or 1.0
         if max_correspondence_distance is None:
@@ -229,12 +239,13 @@ def load_model(weights=None, config: str | GeoTransformerConfig = "3dmatch", dev
 
 
 def registration_geotransformer(source, target, model: GeoTransformerRegistration | None = None,
-                                voxel_size: float | None = 0.025,
+                                voxel_size: float | str | None = MODEL_VOXEL,
                                 max_correspondence_distance: float | None = None,
                                 **kwargs) -> reg.RegistrationResult:
     """Drop-in for Open3D's global registration: `RegistrationResult` mapping source -> target.
 
-    voxel_size: input voxelisation in metres (None: use the points as given, already voxelised).
+    voxel_size: input voxelisation in metres ("auto": the model's own voxel, 2.5 cm for the
+    3DMatch checkpoints; None: use the points as given, already voxelised).
     Other keyword arguments go to `GeoTransformerRegistration.match` (scale, max_points,
     estimation, seed).
     """

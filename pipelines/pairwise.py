@@ -50,7 +50,7 @@ def read_cloud(path: Path) -> o3d.geometry.PointCloud:
     return cloud
 
 
-def run_backend(backend: str, source, target, model: str | None, config: str, voxel_size: float,
+def run_backend(backend: str, source, target, model: str | None, config: str, voxel_size: float | str,
                 scale: float | None, seed: int, device: str):
     """The back-end's RegistrationResult for source -> target."""
     if backend == "fpfh-ransac":
@@ -80,7 +80,8 @@ def result_dict(result, seconds: float, backend: str) -> dict:
 @click.option("--config", default="3dmatch", show_default=True,
               help="Model config of a released checkpoint: 3dmatch, kitti, modelnet (+ -lite).")
 @click.option("--voxel-size", type=float, default=None,
-              help="Voxel size in metres (default: the model's, 0.025; 0.05 for fpfh-ransac/fgr).")
+              help="Voxel size in metres (default: the model's own for geotransformer; 0.05 for "
+                   "fpfh-ransac/fgr).")
 @click.option("--scale", type=float, default=None, help="Factor to metres, e.g. 0.001 for millimetres.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--device", default="cpu", show_default=True)
@@ -93,7 +94,7 @@ def register_command(source: Path, target: Path, backend: str, model: str | None
     """Register SOURCE onto TARGET; print the 4x4 transform (source -> target)."""
     source_cloud, target_cloud = read_cloud(source), read_cloud(target)
     if voxel_size is None:
-        voxel_size = 0.025 if backend == "geotransformer" else 0.05
+        voxel_size = "auto" if backend == "geotransformer" else 0.05
     start = time.perf_counter()
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")

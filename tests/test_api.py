@@ -93,6 +93,17 @@ def test_numpy_legacy_and_tensor_clouds_give_the_same_answer(golden_model, moved
     np.testing.assert_array_equal(answers[0], answers[2])
 
 
+def test_default_voxel_is_the_models_own(golden_model, moved_pair):
+    """voxel_size="auto" (the default) voxelises at the loaded model's stage-0 voxel."""
+    source, target, _ = moved_pair
+    assert golden_model.input_voxel_size("auto") == golden_model.cfg.voxel_size == 0.025
+    np.testing.assert_array_equal(golden_model.match(source, target).transformation,
+                                  golden_model.match(source, target, voxel_size=0.025).transformation)
+    for bad in (0.0, -1.0, "coarse"):
+        with pytest.raises(ValueError, match="voxel_size must be positive"):
+            golden_model.match(source, target, voxel_size=bad)
+
+
 def test_two_calls_give_the_same_bits(golden_model, moved_pair):
     source, target, _ = moved_pair
     first = golden_model.match(source, target, max_points=3000, seed=3)

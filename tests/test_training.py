@@ -341,3 +341,33 @@ def test_cli_bad_input(synth_data, tmp_path, args, message):
     args = [a.format(data=synth_data, tmp=tmp_path) for a in args]
     result = CliRunner().invoke(main, ["train", "--out", str(tmp_path / "run"), *args])
     assert result.exit_code == 2 and message in result.output, result.output
+
+
+def test_export_weights_then_fine_tune_from_them(synth_data, tmp_path):
+    """`export-weights` keeps only what inference needs (loads with load_model, registers the
+    same as the run checkpoint); `train --init` starts a new run from exactly those weights."""
+    trainer = _trainer(synth_data, tmp_path / "run", steps=2)
+    trainer.start()
+    trainer.run()
+    exported = tmp_path / "weights.pth"
+    result = CliRunner().invoke(main, ["export-weights", str(tmp_path / "run"), str(exported)])
+    assert result.exit_code == 0, result.output
+    saved = torch.load(exported, weights_only=True)
+    assert set(saved) == {"model", "config", "neighbor_limits", "provenance"}
+    assert saved["provenance"]["step"] == 2
+    assert exported.stat().st_size < 0.5 * (tmp_path / "run" / "checkpoint.pth").stat().st_size
+    record = fragment_folder_pairs(synth_data)[0]
+    ref, src = read_points(record.ref_path), read_points(record.src_path)
+    from_run = load_model(tmp_path / "run" / "checkpoint.pth").match(src, ref).transformation
+    np.testing.assert_array_equal(load_model(exported).match(src, ref).transformation, from_run)
+
+    tuned = _trainer(synth_data, tmp_path / "tuned", steps=1)
+    tuned.start(torch.load(exported, weights_only=True))
+    assert list(tuned.model_cfg.neighbor_limits) == saved["neighbor_limits"]
+    for key, value in trainer.model.state_dict().items():
+        assert torch.equal(value, tuned.model.state_dict()[key]), key
+    other = _trainer(synth_data, tmp_path / "wrong", config="3dmatch", steps=1)
+    with pytest.raises(ValueError, match="does not match"):
+        other.start(torch.load(exported, weights_only=True))
+    bad = CliRunner().invoke(main, ["export-weights", str(tmp_path / "nothing"), str(tmp_path / "x.pth")])
+    assert bad.exit_code == 2 and "not found" in bad.output and not (tmp_path / "x.pth").exists()

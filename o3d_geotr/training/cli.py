@@ -11,9 +11,11 @@ import torch
 
 from pipelines.synthetic import SynthConfig, generate_dataset
 
+from ..checkpoint import read_checkpoint
 from ..config import config_from_dict
 from .datasets import PairDataset, open_pairs, select_overlap, split_scenes
 from .run_config import TrainConfig, resolve_config, train_config_from_dict
+from .export import export_weights
 from .trainer import RUN_CONFIG, Trainer
 
 def _synthesize(data: Path, scenes: int, seed: int) -> None:
@@ -60,6 +62,9 @@ def _path(value: Path | None) -> str | None:
 @click.option("--steps", type=int, default=None, help="Total training steps (pairs).")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda or cuda:N.")
 @click.option("--resume", is_flag=True, help="Continue the run in --out where it stopped.")
+@click.option("--init", "init_weights", type=click.Path(path_type=Path), default=None,
+              help="Fine-tune: start a new run from these weights (exported or run checkpoint, or "
+                   "a released checkpoint of the same --config) instead of random ones.")
 @click.option("--metadata", type=click.Path(path_type=Path), default=None,
               help="PREDATOR-style metadata .pkl (pcd0/pcd1 paths relative to --data).")
 @click.option("--fragments", type=click.Path(path_type=Path), default=None,
@@ -83,7 +88,7 @@ def _path(value: Path | None) -> str | None:
 @click.option("--threads", type=click.IntRange(min=1), default=None,
               help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-def train_command(config_spec, data, run_dir, steps, device, resume, metadata, fragments, val_data,
+def train_command(config_spec, data, run_dir, steps, device, resume, init_weights, metadata, fragments, val_data,
                   val_metadata, val_scenes, synth_scenes, synth_seed, seed, checkpoint_every,
                   val_every, val_pairs, point_limit, min_overlap, input_voxel_size, threads,
                   quiet) -> None:
@@ -100,6 +105,8 @@ def train_command(config_spec, data, run_dir, steps, device, resume, metadata, f
                      val_every=val_every, val_pairs=val_pairs, min_overlap=min_overlap,
                      input_voxel_size=input_voxel_size)
     try:
+        if resume and init_weights is not None:
+            raise click.UsageError("--init starts a new run; it cannot be combined with --resume")
         if resume:
             saved_path = run_dir / RUN_CONFIG
             if not saved_path.is_file():
@@ -125,14 +132,15 @@ def train_command(config_spec, data, run_dir, steps, device, resume, metadata, f
                 cfg = cfg.replace(augment=dataclasses.replace(cfg.augment, point_limit=point_limit))
             info = {"data": _path(data), "metadata": _path(metadata), "fragments": _path(fragments),
                     "val_data": _path(val_data), "val_metadata": _path(val_metadata),
-                    "val_scenes": 0 if val_data is not None else val_scenes}
+                    "val_scenes": 0 if val_data is not None else val_scenes,
+                    "init": _path(init_weights)}
         train, val, counts = _datasets(info, cfg)
         trainer = Trainer(model_cfg, cfg, train, run_dir, val, torch_device,
                           {**info, **counts}, progress=not quiet)
         if resume:
             trainer.resume()
         else:
-            trainer.start()
+            trainer.start(read_checkpoint(init_weights) if init_weights is not None else None)
     except ValueError as err:
         raise click.UsageError(str(err)) from None
     click.echo(f"{model_cfg.name}: {counts['train_pairs']} training pairs "
@@ -142,3 +150,16 @@ def train_command(config_spec, data, run_dir, steps, device, resume, metadata, f
     result = trainer.run()
     state = "stopped (resume with --resume)" if result.interrupted else "done"
     click.echo(f"{state} at step {result.step}; checkpoint {result.checkpoint}")
+
+
+@click.command("export-weights")
+@click.argument("run", type=click.Path(path_type=Path))
+@click.argument("out", type=click.Path(path_type=Path))
+def export_command(run: Path, out: Path) -> None:
+    """Write the inference weights of training RUN (folder or checkpoint.pth) to OUT, for
+    `load_model(OUT)` / `--model OUT` (model, config, neighbour limits, provenance)."""
+    try:
+        path = export_weights(run, out)
+    except ValueError as err:
+        raise click.UsageError(str(err)) from None
+    click.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")

@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from pipelines.io_formats import atomic_write_text
 
+from ..checkpoint import check_state_dict
 from ..config import GeoTransformerConfig, config_from_dict
 from ..model import GeoTransformer
 from ..ops.pyramid import calibrate_neighbor_limits
@@ -123,15 +124,21 @@ class Trainer:
         return {"model": self.model_cfg.to_dict(), "training": self.cfg.to_dict(),
                 "data": self.data_info}
 
-    def start(self) -> None:
+    def start(self, init: dict | None = None) -> None:
         """A new run: refuse a run folder that has a checkpoint, calibrate neighbour limits,
-        write config.json and the step-0 checkpoint (so any run can be resumed)."""
+        write config.json and the step-0 checkpoint (so any run can be resumed).
+
+        `init` (a `read_checkpoint` dict) fine-tunes: its weights, and its neighbour limits
+        when it carries them, replace the random start and the calibration."""
         if (self.run_dir / CHECKPOINT).exists():
             raise ValueError(f"{self.run_dir} already holds a training run; pass --resume to "
                              "continue it or choose another --out folder")
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        limits = self._calibrate()
+        limits = (init or {}).get("neighbor_limits") or self._calibrate()
         self._build(self.model_cfg.replace(neighbor_limits=tuple(limits)))
+        if init is not None:
+            check_state_dict(self.model, init["model"], self.model_cfg.name)
+            self.model.load_state_dict(init["model"], strict=True)
         np.random.seed(self.cfg.seed)
         atomic_write_text(self.run_dir / RUN_CONFIG, json.dumps(self._run_config(), indent=1) + "\n")
         self.save()
