@@ -1,8 +1,9 @@
 """Registration recall of GeoTransformer vs Open3D FPFH + RANSAC on held-out synthetic pairs.
 
-    python bench/accuracy.py [--weights CHECKPOINT] [--scenes 12] [--seed 9000] [--data DIR]
+    python bench/accuracy.py [--weights CHECKPOINT] [--scenes 10] [--frames 1000] [--seed 9000] [--data DIR]
 
-Generates (or reuses) held-out synthetic scenes with a seed the training data never uses,
+Generates (or reuses) held-out synthetic scenes with a seed the training data never uses
+(1000-frame sequences: revisits give many non-consecutive pairs, 50-frame fragments as in training),
 then runs the 3DMatch pair protocol (`pipelines.evaluation.pairs`) on the 3DMatch-like
 (> 30 % overlap) and 3DLoMatch-like (10-30 %) sets with both back-ends in one run:
 GeoTransformer (the bundled model, or --weights) and FPFH + RANSAC with the tutorial settings at
@@ -22,14 +23,16 @@ SHARED = ROOT.parent / "shared"
 BACKENDS = ("geotransformer", "fpfh-ransac")
 
 
-def held_out_scenes(folder: Path, scenes: int, seed: int) -> Path:
-    from pipelines.synthetic import generate_dataset
-    generate_dataset(folder, scenes=scenes, seed=seed, resume=folder.exists(), progress=True)
+def held_out_scenes(folder: Path, scenes: int, seed: int, frames: int) -> Path:
+    from pipelines.synthetic import SynthConfig, generate_dataset
+    generate_dataset(folder, scenes=scenes, seed=seed, config=SynthConfig(frames=frames),
+                     resume=folder.exists(), progress=True)
     return folder
 
 
-def band_recall(folder: Path, band: str, config: dict) -> dict[str, tuple[int, float]]:
-    """(recall pairs, registration recall) of each back-end over all scenes of a band."""
+def band_recall(folder: Path, band: str, config: dict) -> dict[str, tuple[int, float, float]]:
+    """(recall pairs, registration recall, seconds per pair) of each back-end over all scenes
+    of a band."""
     from pipelines.evaluation.pairs import evaluate_pairs
     table = evaluate_pairs(folder / band, BACKENDS, config, fragments_root=folder)["table"]
     result = {}
@@ -37,7 +40,8 @@ def band_recall(folder: Path, band: str, config: dict) -> dict[str, tuple[int, f
         rows = [row for scene, row in table[backend].items() if scene != "mean" and row["recall_pairs"]]
         total = sum(int(row["recall_pairs"]) for row in rows)
         registered = sum(row["registration_recall"] * row["recall_pairs"] for row in rows)
-        result[backend] = (total, registered / total if total else float("nan"))
+        seconds = np.mean([row["seconds_per_pair"] for row in rows])
+        result[backend] = (total, registered / total if total else float("nan"), seconds)
     return result
 
 
@@ -59,18 +63,20 @@ def demo_pair_rmse(weights: str | None) -> float | None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--weights", default=None, help="GeoTransformer checkpoint (default: bundled)")
-    parser.add_argument("--scenes", type=int, default=12)
+    parser.add_argument("--scenes", type=int, default=10)
+    parser.add_argument("--frames", type=int, default=1000, help="RGB-D frames per held-out scene")
     parser.add_argument("--seed", type=int, default=9000, help="held-out seed (training uses others)")
-    parser.add_argument("--data", type=Path, default=Path.home() / ".cache" / "o3d_geotr" / "heldout")
+    parser.add_argument("--data", type=Path, default=Path.home() / ".cache" / "o3d_geotr" / "heldout-1000")
     args = parser.parse_args()
     config = {"voxel_size": 0.05, "seed": 0, "ransac_max_iteration": 100000,
               "ransac_confidence": 0.999, "geotransformer_weights": args.weights or ""}
-    folder = held_out_scenes(args.data, args.scenes, args.seed)
+    folder = held_out_scenes(args.data, args.scenes, args.seed, args.frames)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         for band in ("3DMatch", "3DLoMatch"):
             recall = band_recall(folder, band, config)
-            print(f"{band:10s} recall pairs {recall['geotransformer'][0]:4d}  RR GeoTransformer "
-                  f"{recall['geotransformer'][1]:.3f}  RR FPFH+RANSAC 5 cm {recall['fpfh-ransac'][1]:.3f}")
+            (pairs, ours, our_s), (_, fpfh, fpfh_s) = recall["geotransformer"], recall["fpfh-ransac"]
+            print(f"{band:10s} recall pairs {pairs:4d}  RR GeoTransformer {ours:.3f} ({our_s:.2f} s/pair)"
+                  f"  RR FPFH+RANSAC 5 cm {fpfh:.3f} ({fpfh_s:.2f} s/pair)")
     rmse = demo_pair_rmse(args.weights)
     if rmse is not None:
         print(f"real 3DMatch demo pair: RMSE {rmse:.3f} m, registered: {rmse < 0.2}")

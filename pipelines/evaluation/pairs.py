@@ -81,18 +81,11 @@ def translation_error(estimate: np.ndarray, ground_truth: np.ndarray) -> float:
     return float(np.linalg.norm(estimate[:3, 3] - ground_truth[:3, 3]))
 
 
-def putative_correspondences(backend: str, source: o3d.geometry.PointCloud,
-                             target: o3d.geometry.PointCloud,
+def putative_correspondences(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
                              config: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
-    """Matched (source points, target points) a back-end's estimator starts from.
-
-    FPFH back-ends: mutual nearest neighbours in FPFH space of the voxelised clouds (what
-    their RANSAC / FGR consume). GeoTransformer: the model's `match` correspondences.
+    """Matched (source points, target points) an FPFH back-end's estimator starts from:
+    mutual nearest neighbours in FPFH space of the voxelised clouds (what RANSAC / FGR consume).
     """
-    if backend == "geotransformer":
-        match = geotransformer_model(config["geotransformer_weights"]).match(
-            source, target, seed=config["seed"])
-        return np.asarray(match.source_points), np.asarray(match.target_points)
     source_down, source_fpfh = preprocess_fpfh(source, config["voxel_size"])
     target_down, target_fpfh = preprocess_fpfh(target, config["voxel_size"])
     source_features, target_features = source_fpfh.data.T, target_fpfh.data.T
@@ -101,6 +94,25 @@ def putative_correspondences(backend: str, source: o3d.geometry.PointCloud,
     mutual = np.flatnonzero(backward[forward] == np.arange(len(forward)))
     return (np.asarray(source_down.points)[mutual],
             np.asarray(target_down.points)[forward[mutual]])
+
+
+def register_pair(backend: str, source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
+                  config: Mapping[str, Any]) -> tuple[np.ndarray, float, tuple[np.ndarray, np.ndarray]]:
+    """(estimated source -> target transform, its wall time, putative correspondences).
+
+    GeoTransformer's one `match` call gives both the transform and the correspondences
+    (exactly what `register_global` would return); the FPFH back-ends' matches are computed
+    apart, outside the timing."""
+    start = time.perf_counter()
+    if backend == "geotransformer":
+        match = geotransformer_model(config["geotransformer_weights"]).match(
+            source, target, seed=config["seed"])
+        seconds = time.perf_counter() - start
+        return match.transformation, seconds, (np.asarray(match.source_points),
+                                               np.asarray(match.target_points))
+    estimate = np.asarray(register_global(backend, source, target, config).transformation)
+    seconds = time.perf_counter() - start
+    return estimate, seconds, putative_correspondences(source, target, config)
 
 
 def inlier_ratio(source_points: np.ndarray, target_points: np.ndarray,
@@ -167,12 +179,8 @@ def evaluate_scene(scene: Path, backends: Sequence[str], config: Mapping[str, An
         if (i, j) not in informations:
             raise ValueError(f"{info_path} has no entry for pair {i} {j} of gt.log")
         for backend in backends:
-            start = time.perf_counter()
-            estimate = np.asarray(register_global(backend, cloud(j), cloud(i),
-                                                  config).transformation)
-            seconds = time.perf_counter() - start
-            source_points, target_points = putative_correspondences(backend, cloud(j),
-                                                                    cloud(i), config)
+            estimate, seconds, (source_points, target_points) = register_pair(
+                backend, cloud(j), cloud(i), config)
             results.append(PairEvaluation(
                 scene_name(scene), backend, j, i,
                 inlier_ratio(source_points, target_points, ground_truth),
