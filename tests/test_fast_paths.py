@@ -93,6 +93,24 @@ def test_scaling_sinkhorn_equals_log_domain():
     assert torch.equal(fast[~valid], slow[~valid])
 
 
+def test_scaling_sinkhorn_gradient_equals_log_domain():
+    """Training runs the scaling form through autograd: same loss gradient as the reference's
+    log-domain iteration (masked rows and columns included), and no NaN."""
+    scores, rows, cols = random_ot_inputs(12)
+    weights = torch.randn(6, 21, 18, generator=torch.Generator().manual_seed(13))
+    grads = []
+    for fast in (True, False):
+        ot = LearnableLogOptimalTransport(100, fast=fast)
+        leaf = scores.clone().requires_grad_(True)
+        out = ot(leaf, rows, cols)
+        (out.clamp(min=-1e3) * weights).sum().backward()
+        grads.append((leaf.grad, ot.alpha.grad))
+    (fast_scores, fast_alpha), (slow_scores, slow_alpha) = grads
+    assert torch.isfinite(fast_scores).all() and torch.isfinite(fast_alpha)
+    assert float((fast_scores - slow_scores).abs().max()) < 1e-4 * float(slow_scores.abs().max())
+    assert float((fast_alpha - slow_alpha).abs()) < 1e-4 * float(slow_alpha.abs())
+
+
 def test_scaling_sinkhorn_falls_back_when_the_kernel_underflows():
     scores, rows, cols = random_ot_inputs(11, scale=400.0)   # exp range beyond float64
     padded = torch.nn.functional.pad(scores, (0, 1, 0, 1))
@@ -100,6 +118,9 @@ def test_scaling_sinkhorn_falls_back_when_the_kernel_underflows():
     log_nu = torch.full((6, 18), -np.log(37.0))
     out = scaling_sinkhorn(padded, log_mu, log_nu, 50)
     assert torch.allclose(out, log_sinkhorn(padded, log_mu, log_nu, 50), atol=1e-3)
+    leaf = padded.clone().requires_grad_(True)
+    scaling_sinkhorn(leaf, log_mu, log_nu, 50).sum().backward()
+    assert torch.isfinite(leaf.grad).all()
 
 
 def reference_kpconv(conv: kpconv.KPConv, s_feats, q_points, s_points, neighbors) -> torch.Tensor:

@@ -3,7 +3,9 @@
 `log_sinkhorn` is the reference's log-domain iteration; `scaling_sinkhorn` runs the same
 iteration in the equivalent scaling form a = mu / (K b), b = nu / (K^T a) with K = exp(Z - max)
 in float64: two batched mat-vec products per iteration instead of two log-sum-exps over the
-whole tensor. It falls back to the log domain where K underflows. Tests check they agree.
+whole tensor, in inference and in training (it is differentiable, and every masked entry is
+kept out of divisions and logs, so no NaN reaches the gradient). It falls back to the log
+domain where K underflows. Tests check both values and gradients agree.
 """
 from __future__ import annotations
 
@@ -22,20 +24,28 @@ def log_sinkhorn(scores: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tenso
     return scores + u.unsqueeze(2) + v.unsqueeze(1)
 
 
+def _safe_log(values: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
+    """log(values) where `keep`, 0 elsewhere (those entries are masked out of the result)."""
+    return torch.where(keep, torch.log(torch.where(keep, values, torch.ones_like(values))), 0.0)
+
+
 def scaling_sinkhorn(scores: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor,
                      num_iterations: int) -> torch.Tensor:
     z = scores.double()
     valid = z > -INF / 2
-    shift = torch.where(valid, z, torch.full_like(z, -torch.inf)).amax(dim=(1, 2), keepdim=True)
+    shift = torch.where(valid, z, torch.full_like(z, -torch.inf)).amax(dim=(1, 2), keepdim=True).detach()
     kernel = torch.where(valid, torch.exp(z - shift), torch.zeros_like(z))
     mu, nu = torch.exp(log_mu.double()), torch.exp(log_nu.double())
+    rows, cols = mu > 0, nu > 0
     b = torch.ones_like(nu)
     for _ in range(num_iterations):
-        a = torch.where(mu > 0, mu / torch.bmm(kernel, b.unsqueeze(2)).squeeze(2), 0.0)
-        b = torch.where(nu > 0, nu / torch.bmm(kernel.transpose(1, 2), a.unsqueeze(2)).squeeze(2), 0.0)
-    log_a, log_b = torch.log(a), torch.log(b)
-    good = ((torch.isfinite(log_a) | (mu == 0)).all(dim=1)
-            & (torch.isfinite(log_b) | (nu == 0)).all(dim=1))
+        a = mu / torch.where(rows, torch.bmm(kernel, b.unsqueeze(2)).squeeze(2), 1.0)
+        b = nu / torch.where(cols, torch.bmm(kernel.transpose(1, 2), a.unsqueeze(2)).squeeze(2), 1.0)
+    good = (torch.isfinite(a).all(dim=1) & torch.isfinite(b).all(dim=1)
+            & ((a > 0) | ~rows).all(dim=1) & ((b > 0) | ~cols).all(dim=1))
+    if not bool(good.all()) and torch.is_grad_enabled():
+        return log_sinkhorn(scores, log_mu, log_nu, num_iterations)   # a clean graph
+    log_a, log_b = _safe_log(a, rows & good.unsqueeze(1)), _safe_log(b, cols & good.unsqueeze(1))
     out = z - shift + log_a.unsqueeze(2) + log_b.unsqueeze(1)
     out = torch.where(valid, out, torch.full_like(out, -INF)).to(scores.dtype)
     if not bool(good.all()):
@@ -75,7 +85,6 @@ class LearnableLogOptimalTransport(nn.Module):
         log_nu[:, num_col] = torch.log(valid_rows) + norm
         log_nu[pad_cols] = -INF
 
-        use_scaling = self.fast and not torch.is_grad_enabled()
-        sinkhorn = scaling_sinkhorn if use_scaling else log_sinkhorn
+        sinkhorn = scaling_sinkhorn if self.fast else log_sinkhorn
         out = sinkhorn(padded, log_mu, log_nu, self.num_iterations)
         return out - norm.view(-1, 1, 1)
