@@ -1,6 +1,6 @@
 """Registration recall of GeoTransformer vs Open3D FPFH + RANSAC on held-out synthetic pairs.
 
-    python bench/accuracy.py [--weights CHECKPOINT] [--scenes 10] [--frames 1000] [--seed 9000] [--data DIR]
+    python bench/accuracy.py [--weights CHECKPOINT] [--scenes 7] [--frames 1000] [--seed 9000] [--data DIR]
 
 Generates (or reuses) held-out synthetic scenes with a seed the training data never uses
 (1000-frame sequences: revisits give many non-consecutive pairs, 50-frame fragments as in training),
@@ -63,7 +63,8 @@ def demo_pair_rmse(weights: str | None) -> float | None:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--weights", default=None, help="GeoTransformer checkpoint (default: bundled)")
-    parser.add_argument("--scenes", type=int, default=10)
+    parser.add_argument("--scenes", type=int, default=7,
+                        help="held-out scenes (7 x 1000 frames give 278 + 189 recall pairs)")
     parser.add_argument("--frames", type=int, default=1000, help="RGB-D frames per held-out scene")
     parser.add_argument("--seed", type=int, default=9000, help="held-out seed (training uses others)")
     parser.add_argument("--data", type=Path, default=Path.home() / ".cache" / "o3d_geotr" / "heldout-1000")

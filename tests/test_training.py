@@ -171,6 +171,14 @@ def test_augmentation_keeps_the_transform_exact():
         assert not np.allclose(aug_t, transform)
     noisy = augment_pair(ref, src, transform, AugmentConfig(point_limit=100), np.random.default_rng(1))
     assert len(noisy[0]) == len(noisy[1]) == 100
+    for seed in range(8):   # bounded rotation: exact transform, and the turn stays within 20 degrees
+        mild = augment_pair(ref, src, transform, AugmentConfig(noise=0.0, point_limit=None,
+                                                               rotation_degrees=20.0),
+                            np.random.default_rng(seed))
+        np.testing.assert_allclose(mild[1] @ mild[2][:3, :3].T + mild[2][:3, 3], mild[0], atol=1e-9)
+        turn = mild[2][:3, :3] @ transform[:3, :3].T if not np.allclose(mild[1], src) else \
+            transform[:3, :3].T @ mild[2][:3, :3]
+        assert np.degrees(np.arccos(np.clip((np.trace(turn) - 1) / 2, -1, 1))) <= 20.0 + 1e-6
 
 
 # -- data -------------------------------------------------------------------------------

@@ -11,6 +11,9 @@ from scipy.spatial.transform import Rotation
 @dataclass(frozen=True)
 class AugmentConfig:
     rotation: bool = True            # rotate ref or src (coin flip) by a random rotation
+    rotation_degrees: float | None = None   # None: the reference's full random Euler angles;
+    #   x: a uniformly random axis and an angle uniform in [0, x] degrees (milder, e.g. for
+    #   sensor-frame data whose fragments are roughly upright)
     noise: float = 0.005             # per-coordinate uniform noise in [-noise/2, noise/2], metres
     point_limit: int | None = 30000  # random subset of at most this many points per cloud
 
@@ -22,9 +25,14 @@ def limit_points(points: np.ndarray, limit: int | None, rng: np.random.Generator
     return points[rng.permutation(len(points))[:limit]]
 
 
-def random_rotation(rng: np.random.Generator) -> np.ndarray:
-    """The reference's `random_sample_rotation`: zyx Euler angles uniform in [0, 2 pi)."""
-    return Rotation.from_euler("zyx", rng.random(3) * 2 * np.pi).as_matrix()
+def random_rotation(rng: np.random.Generator, max_degrees: float | None = None) -> np.ndarray:
+    """The reference's `random_sample_rotation` (zyx Euler angles uniform in [0, 2 pi)), or
+    with `max_degrees` a random axis turned by an angle uniform in [0, max_degrees]."""
+    if max_degrees is None:
+        return Rotation.from_euler("zyx", rng.random(3) * 2 * np.pi).as_matrix()
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    return Rotation.from_rotvec(axis * np.radians(max_degrees) * rng.random()).as_matrix()
 
 
 def augment_pair(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, cfg: AugmentConfig,
@@ -34,7 +42,7 @@ def augment_pair(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, cfg: A
     src = limit_points(src, cfg.point_limit, rng)
     rotation, translation = transform[:3, :3], transform[:3, 3]
     if cfg.rotation:
-        turn = random_rotation(rng)
+        turn = random_rotation(rng, cfg.rotation_degrees)
         if rng.random() > 0.5:
             ref, rotation, translation = ref @ turn.T, turn @ rotation, turn @ translation
         else:
