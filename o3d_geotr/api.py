@@ -103,10 +103,12 @@ class GeoTransformerRegistration:
         model_points = limit_points(model_points, max_points, seed)
         return _Prepared(model_points.astype(np.float32), original, kept)
 
-    def _check_superpoints(self, pyramid, sizes: dict[str, int]) -> None:
-        """ValueError when a cloud gives too few superpoints for the network."""
+    def _check_superpoints(self, pyramid, ref_size: int, src_size: int) -> None:
+        """ValueError when a cloud gives too few superpoints for the network (the pyramid
+        stacks the target (ref) before the source)."""
         coarse_voxel = self.cfg.voxel_size * 2 ** (self.cfg.num_stages - 1)
-        for (name, size), count in zip(sizes.items(), pyramid.lengths[-1]):
+        named = (("target", ref_size), ("source", src_size))
+        for (name, size), count in zip(named, pyramid.lengths[-1]):
             if count < self.min_superpoints:
                 raise ValueError(
                     f"{name} is too small for the {self.cfg.num_stages}-stage pyramid: its {size} "
@@ -135,7 +137,7 @@ class GeoTransformerRegistration:
         src = self._prepare(source, "source", voxel_size, scale, max_points, seed)
         ref = self._prepare(target, "target", voxel_size, scale, max_points, seed)
         pyramid = self.model.pyramid(ref.points, src.points, self._limits(ref.points, src.points))
-        self._check_superpoints(pyramid, {"target": len(ref.points), "source": len(src.points)})
+        self._check_superpoints(pyramid, len(ref.points), len(src.points))
         timings["preprocess"] = time.perf_counter() - t0
         t0 = time.perf_counter()
         with torch.no_grad():
@@ -218,9 +220,10 @@ def load_model(weights=None, config: str | GeoTransformerConfig = "3dmatch", dev
     """
     if weights is None:
         if not DEFAULT_WEIGHTS.is_file():
-            raise ValueError("no bundled weights are installed yet: pass weights=PATH to a "
-                             "GeoTransformer checkpoint (e.g. the released geotransformer-3dmatch.pth.tar "
-                             "with config='3dmatch') or one trained with `o3d-geotr train`")
+            raise ValueError(f"the bundled weights {DEFAULT_WEIGHTS} are missing (reinstall "
+                             "o3d_geotr): or pass weights=PATH to a GeoTransformer checkpoint (e.g. "
+                             "the released geotransformer-3dmatch.pth.tar with config='3dmatch') "
+                             "or one trained with `o3d-geotr train`")
         weights = DEFAULT_WEIGHTS
     checkpoint = read_checkpoint(weights)
     saved = checkpoint.get("config")
