@@ -15,9 +15,16 @@ def pad_zero_row(feats: torch.Tensor) -> torch.Tensor:
     return torch.cat([feats, feats.new_zeros((1,) + feats.shape[1:])], dim=0)
 
 
+def select_rows(table: torch.Tensor, indices: torch.Tensor) -> torch.Tensor:
+    """`table[indices]` for an integer index tensor of any shape, by `index_select` (several
+    times faster than advanced indexing for row gathers on CPU; the same values)."""
+    rows = torch.index_select(table, 0, indices.reshape(-1))
+    return rows.reshape(*indices.shape, *table.shape[1:])
+
+
 def gather_rows(feats: torch.Tensor, indices: torch.Tensor) -> torch.Tensor:
     """`feats[indices]` where index len(feats) (the pad) gives a zero row."""
-    return pad_zero_row(feats)[indices]
+    return select_rows(pad_zero_row(feats), indices)
 
 
 def kernel_influences(q_points: torch.Tensor, s_points: torch.Tensor, neighbor_indices: torch.Tensor,
@@ -28,7 +35,7 @@ def kernel_influences(q_points: torch.Tensor, s_points: torch.Tensor, neighbor_i
     an (M, H, K, 3) difference tensor.
     """
     padded = torch.cat([s_points, s_points.new_full((1, 3), 1e6)], dim=0)
-    offsets = padded[neighbor_indices] - q_points.unsqueeze(1)                  # (M, H, 3)
+    offsets = select_rows(padded, neighbor_indices) - q_points.unsqueeze(1)     # (M, H, 3)
     sq = torch.matmul(offsets, kernel_points.T).mul_(-2.0)
     sq += (offsets * offsets).sum(dim=2, keepdim=True)
     sq += (kernel_points * kernel_points).sum(dim=1)
@@ -73,11 +80,12 @@ class KPConv(nn.Module):
         flat_weights = self.weights.reshape(-1, self.out_channels)                 # (K*C, O)
         positive = gather_rows((s_feats.sum(dim=1) > 0).to(s_feats.dtype).unsqueeze(1),
                                neighbor_indices).sum(dim=(1, 2))                   # (M,)
+        padded = pad_zero_row(s_feats)
         outputs = []
         for start in range(0, len(q_points), KPCONV_CHUNK_ROWS):
             rows = slice(start, start + KPCONV_CHUNK_ROWS)
             weighted = torch.bmm(influences[rows].transpose(1, 2),
-                                 gather_rows(s_feats, neighbor_indices[rows]))    # (m, K, C)
+                                 select_rows(padded, neighbor_indices[rows]))     # (m, K, C)
             outputs.append(weighted.reshape(weighted.shape[0], -1) @ flat_weights)
         output = torch.cat(outputs, dim=0) if outputs else s_feats.new_zeros(0, self.out_channels)
         output = output / torch.clamp(positive, min=1.0).unsqueeze(1)
