@@ -13,12 +13,14 @@ pair counts per band, and whether the real 3DMatch demo pair in ../shared regist
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 import numpy as np
 import open3d as o3d
 
 ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 SHARED = ROOT.parent / "shared"
 BACKENDS = ("geotransformer", "fpfh-ransac")
 

@@ -2,7 +2,7 @@
 
 `log_sinkhorn` is the reference's log-domain iteration; `scaling_sinkhorn` runs the same
 iteration in the equivalent scaling form a = mu / (K b), b = nu / (K^T a) with K = exp(Z - max)
-(float64 in inference, float32 in training): two batched mat-vec products per iteration instead of two log-sum-exps over the
+in float64: two batched mat-vec products per iteration instead of two log-sum-exps over the
 whole tensor, in inference and in training (it is differentiable, and every masked entry is
 kept out of divisions and logs, so no NaN reaches the gradient). It falls back to the log
 domain where K underflows. Tests check both values and gradients agree.
@@ -30,12 +30,12 @@ def _safe_log(values: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
 
 
 def scaling_sinkhorn(scores: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor,
-                     num_iterations: int, dtype: torch.dtype = torch.float64) -> torch.Tensor:
-    z = scores.to(dtype)
+                     num_iterations: int) -> torch.Tensor:
+    z = scores.double()
     valid = z > -INF / 2
     shift = torch.where(valid, z, torch.full_like(z, -torch.inf)).amax(dim=(1, 2), keepdim=True).detach()
     kernel = torch.where(valid, torch.exp(z - shift), torch.zeros_like(z))
-    mu, nu = torch.exp(log_mu.to(dtype)), torch.exp(log_nu.to(dtype))
+    mu, nu = torch.exp(log_mu.double()), torch.exp(log_nu.double())
     rows, cols = mu > 0, nu > 0
     b = torch.ones_like(nu)
     for _ in range(num_iterations):
@@ -86,10 +86,9 @@ class LearnableLogOptimalTransport(nn.Module):
         log_nu[pad_cols] = -INF
 
         if self.fast:
-            # float64 for inference (the golden equality); float32 when training, ~10 % faster
-            # steps with gradients still within 1e-4 of the log domain (tests).
-            dtype = torch.float32 if torch.is_grad_enabled() else torch.float64
-            out = scaling_sinkhorn(padded, log_mu, log_nu, self.num_iterations, dtype)
+            # float64 also in training: in float32 the gradient of mu / (K b) overflows where
+            # K b is tiny although the forward values are finite (NaN weights after one step).
+            out = scaling_sinkhorn(padded, log_mu, log_nu, self.num_iterations)
         else:
             out = log_sinkhorn(padded, log_mu, log_nu, self.num_iterations)
         return out - norm.view(-1, 1, 1)

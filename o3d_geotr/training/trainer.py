@@ -190,6 +190,8 @@ class Trainer:
             return None
         losses.total.backward()
         grad_norm = torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip_norm)
+        if not torch.isfinite(grad_norm):   # never let one bad pair turn the weights into NaN
+            return None
         self.optimizer.step()
         return {"step": self.step, "loss": float(losses.total.detach()),
                 "coarse": float(losses.coarse.detach()), "fine": float(losses.fine.detach()),
