@@ -23,9 +23,8 @@ def inference_weights(checkpoint: dict) -> dict:
         raise ValueError(f"not a training checkpoint of this project (missing {', '.join(missing)})")
     history = checkpoint.get("history", {})
     validation = history.get("validation", [])
-    return {"model": {k: v.detach().clone().float() if v.is_floating_point() else v.clone()
-                      for k, v in checkpoint["model"].items()},
-            "config": checkpoint["config"], "neighbor_limits": list(checkpoint["neighbor_limits"]),
+    return {"model": checkpoint["model"], "config": checkpoint["config"],
+            "neighbor_limits": list(checkpoint["neighbor_limits"]),
             "provenance": {**{k: checkpoint[k] for k in PROVENANCE_KEYS if k in checkpoint},
                            "last_validation": validation[-1] if validation else None}}
 
