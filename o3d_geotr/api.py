@@ -15,6 +15,7 @@ import open3d as o3d
 import torch
 from scipy.spatial import cKDTree
 
+from .allocator import tune_malloc
 from .checkpoint import check_state_dict, read_checkpoint
 from .config import GeoTransformerConfig, config_from_dict, get_config
 from .inputs import (as_points, check_not_empty, drop_non_finite, limit_points, voxel_downsample,
@@ -217,6 +218,7 @@ def load_model(weights=None, config: str | GeoTransformerConfig = "3dmatch", dev
 
     Project checkpoints carry their own config and neighbour limits; released reference
     checkpoints need the matching `config` name. Loads with strict key and shape checking.
+    On CPU it also keeps freed memory for reuse (`allocator.tune_malloc`, process-wide).
     """
     if weights is None:
         if not DEFAULT_WEIGHTS.is_file():
@@ -238,6 +240,8 @@ def load_model(weights=None, config: str | GeoTransformerConfig = "3dmatch", dev
     check_state_dict(model, checkpoint["model"], cfg.name)
     model.load_state_dict(checkpoint["model"], strict=True)
     limits = neighbor_limits or checkpoint.get("neighbor_limits") or cfg.neighbor_limits
+    if torch_device.type == "cpu":
+        tune_malloc()
     return GeoTransformerRegistration(model.to(torch_device), limits)
 
 

@@ -45,6 +45,26 @@ def test_tabulated_embedding_equals_direct(monkeypatch, reduction, distance_tabl
     assert relative(tabulated, direct) < TOL
 
 
+def test_tabulated_embedding_gradient_equals_direct():
+    """Training takes the tabulated path under autograd (fresh tensors, no reused buffers)."""
+    emb = GeometricStructureEmbedding(32, sigma_d=0.2, sigma_a=15, angle_k=3)
+    randomise(emb, 0)
+    points = cloud(40, 1, extent=3.0)
+    weights = torch.randn(40, 40, 32, generator=torch.Generator().manual_seed(2))
+    grads = []
+    for tabulated in (True, False):
+        emb.zero_grad()
+        if tabulated:
+            _, _, make_rows = emb.tabulated(points)
+            out = torch.cat([make_rows(slice(s, s + 16)) for s in range(0, 40, 16)])
+        else:
+            out = emb(points)
+        (out * weights).sum().backward()
+        grads.append([p.grad.clone() for p in (emb.proj_d.weight, emb.proj_a.weight, emb.proj_a.bias)])
+    for fast, slow in zip(*grads):
+        assert relative(fast, slow) < TOL
+
+
 @pytest.mark.parametrize("lite", [False, True])
 def test_transformer_fast_path_equals_paper_formulation(lite):
     model = GeometricTransformer(48, 32, 64, 4, ["self", "cross", "self", "cross"], 0.2, 15.0, 3, lite=lite)
@@ -80,17 +100,19 @@ def random_ot_inputs(seed: int, scale: float = 3.0):
     return scores, row_masks, col_masks
 
 
-def test_scaling_sinkhorn_equals_log_domain():
+@pytest.mark.parametrize("scale", [3.0, 30.0])   # 30: exp range beyond float32 (inference dtype)
+def test_scaling_sinkhorn_equals_log_domain(scale):
+    """Against the log-domain iteration in float64: within float32 rounding of the
+    log-probabilities (1e-6 of their magnitude), as accurate as the reference's float32 one."""
     ot = LearnableLogOptimalTransport(100)
-    scores, rows, cols = random_ot_inputs(10)
+    scores, rows, cols = random_ot_inputs(10, scale)
     with torch.no_grad():
         fast = ot(scores, rows, cols)
-        ot.fast = False
-        slow = ot(scores, rows, cols)
-    valid = slow > -1e11
+        exact = LearnableLogOptimalTransport(100, fast=False).double()(scores.double(), rows, cols)
+    valid = exact > -1e11
     assert torch.equal(fast > -1e11, valid)
-    assert float((fast[valid] - slow[valid]).abs().max()) < 1e-4  # log-probabilities, float32 level
-    assert torch.equal(fast[~valid], slow[~valid])
+    tolerance = 1e-5 + 1e-6 * float(exact[valid].abs().max())
+    assert float((fast.double()[valid] - exact[valid]).abs().max()) < tolerance
 
 
 def test_scaling_sinkhorn_gradient_equals_log_domain():
@@ -237,6 +259,27 @@ def test_radius_neighbours_of_a_batch_with_a_cloud_smaller_than_the_limit():
     assert np.all(table[300:, 20:] == 320) and np.all(np.sort(table[300:, :20], 1) == np.arange(300, 320))
     d2 = ((points[:, None] - np.concatenate([points, [[np.inf] * 3]])[table]) ** 2).sum(-1)
     assert np.all(np.diff(d2[:300], axis=1) >= 0)     # sorted by distance
+
+
+def test_radius_neighbours_decide_the_boundary_shell_in_float32():
+    """Pairs within float rounding of the radius: the same sets as a full float32 d^2 < r^2."""
+    from o3d_geotr.ops.pyramid import radius_neighbors
+    rng = np.random.default_rng(31)
+    radius = 0.0625
+    base = rng.uniform(-3, 3, (400, 3)).astype(np.float32)
+    directions = rng.normal(size=(400, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    stretch = 1 + rng.uniform(-3e-7, 3e-7, (400, 1))
+    points = np.concatenate([base, (base + directions * radius * stretch).astype(np.float32)])
+    lengths = np.array([len(points)])
+    table = radius_neighbors(points, points, lengths, lengths, radius, limit=64)
+    diff = points[:, None, :] - points[None, :, :]
+    d2 = diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1] + diff[..., 2] * diff[..., 2]
+    inside = d2 < np.float32(radius) * np.float32(radius)
+    shell_inside = inside[np.arange(400), np.arange(400) + 400]
+    assert 0.1 < shell_inside.mean() < 0.9      # the shell really straddles the radius
+    for row, expected in zip(table, inside):
+        assert set(row[row < len(points)].tolist()) == set(np.nonzero(expected)[0].tolist())
 
 
 def test_running_maxpool_equals_max_over_gathered_neighbours():

@@ -23,8 +23,15 @@ TABLE_STEP = 1.0 / 256
 # Largest interpolation table; beyond it (clouds far larger than the model's scale) the
 # distance term is evaluated directly.
 MAX_TABLE_ENTRIES = 2 ** 16
-# Rows (i) of the N x N embedding built at once by the tabulated path.
-EMBEDDING_CHUNK_ROWS = 16
+# Bytes of one (rows, N, d_t) block built at once by the tabulated path. The lookups are
+# memory-bound: blocks that stay in the CPU caches build about twice as fast as 16-row blocks
+# of a 400-superpoint cloud (6.5 MB; measured on this project's 2-core box).
+EMBEDDING_BLOCK_BYTES = 3 * 2 ** 20
+
+
+def embedding_chunk_rows(num_points: int, dim: int, element_size: int = 4) -> int:
+    """Rows per block so that one (rows, num_points, dim) block is about EMBEDDING_BLOCK_BYTES."""
+    return max(1, EMBEDDING_BLOCK_BYTES // max(1, num_points * dim * element_size))
 
 
 class SinusoidalPositionalEmbedding(nn.Module):
@@ -83,15 +90,20 @@ class ProjectedSinusoidTable:
         self.deltas = (values[1:] - values[:-1]).to(proj.weight.dtype).contiguous()
         self.x_max = (count - 2) * step
 
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        """f at every entry of x: shape x.shape + (d,)."""
+    def __call__(self, x: torch.Tensor, out: torch.Tensor | None = None,
+                 scratch: torch.Tensor | None = None) -> torch.Tensor:
+        """f at every entry of x: shape x.shape + (d,).
+
+        `out` and `scratch` ((x.numel(), d) buffers, no-grad only) are written instead of
+        allocating: reusing cache-resident buffers is what makes the lookups fast.
+        """
         position = (x / self.step).reshape(-1)
         index = position.floor().clamp(0, len(self.values) - 1)
         frac = (position - index).unsqueeze(1)
         index = index.long()
-        out = torch.addcmul(torch.index_select(self.values, 0, index), frac,
-                            torch.index_select(self.deltas, 0, index))
-        return out.reshape(*x.shape, -1)
+        values = torch.index_select(self.values, 0, index, out=out)
+        deltas = torch.index_select(self.deltas, 0, index, out=scratch)
+        return torch.addcmul(values, frac, deltas, out=out).reshape(*x.shape, -1)
 
 
 class GeometricStructureEmbedding(nn.Module):
@@ -149,23 +161,33 @@ class GeometricStructureEmbedding(nn.Module):
         if d_max / TABLE_STEP < MAX_TABLE_ENTRIES:
             d_table = self._table("distance", self.proj_d, d_max)
         else:
-            def d_table(x: torch.Tensor) -> torch.Tensor:
-                return self.proj_d(self.embedding(x))
+            def d_table(x: torch.Tensor, scratch: torch.Tensor | None = None) -> torch.Tensor:
+                return self.proj_d(self.embedding(x))   # direct: a table would be too large
         a_table = self._table("angle", self.proj_a, 180.0 / self.sigma_a)
+        buffers: list[torch.Tensor] = []   # (accumulator, lookup, scratch), reused across blocks
+
+        def scratch(size: int) -> tuple[torch.Tensor | None, ...]:
+            if torch.is_grad_enabled():       # autograd needs fresh tensors
+                return None, None, None
+            if not buffers or len(buffers[0]) < size:
+                buffers[:] = [points.new_empty(size, self.embedding.d_model) for _ in range(3)]
+            return tuple(buffer[:size] for buffer in buffers)
 
         def make_rows(rows: slice) -> torch.Tensor:
             angles = triplet_angles(points, rows, knn) * self.factor_a        # (r, N, k)
+            acc, lookup, tmp = scratch(angles[..., 0].numel())
             reduced = None
             for x in angles.unbind(dim=-1):       # one neighbour at a time keeps blocks small
-                emb = a_table(x)
                 if reduced is None:
-                    reduced = emb
+                    reduced = a_table(x, acc, tmp)
+                    acc = None if acc is None else reduced
                 elif self.reduction_a == "max":
-                    reduced = torch.maximum(reduced, emb)
+                    reduced = torch.maximum(reduced, a_table(x, lookup, tmp), out=acc)
                 else:
-                    reduced = reduced + emb
+                    reduced = torch.add(reduced, a_table(x, lookup, tmp), out=acc)
             if self.reduction_a == "mean":
                 reduced = reduced / angles.shape[-1]
-            return d_table(dist[rows] / self.sigma_d) + reduced
+            block = d_table(dist[rows] / self.sigma_d, scratch=tmp)
+            return block.add_(reduced)
 
         return dist, knn, make_rows

@@ -6,8 +6,10 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-# Rows of the query table processed at once: bounds the gathered (rows, H, C) features.
-KPCONV_CHUNK_ROWS = 4096
+# Rows of the query table processed at once: bounds the gathered (rows, H, C) features. 1024
+# rows keep each block of the 3DMatch model under glibc's 32 MB mmap threshold, so blocks are
+# reused from the heap instead of being page-faulted in afresh (1.26 -> 1.21 s on the demo pair).
+KPCONV_CHUNK_ROWS = 1024
 
 
 def pad_zero_row(feats: torch.Tensor) -> torch.Tensor:

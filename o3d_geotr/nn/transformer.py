@@ -7,7 +7,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from .attention import GeometricBias, MultiHeadAttention, RPEMultiHeadAttention, TransformerLayer
-from .embedding import EMBEDDING_CHUNK_ROWS, GeometricStructureEmbedding
+from .embedding import GeometricStructureEmbedding, embedding_chunk_rows
 
 LITE_SLOPE = 0.1
 
@@ -61,7 +61,8 @@ class GeometricTransformer(nn.Module):
             emb = self.embedding(points)
             return self._activation(emb) if self.lite else emb
         _, _, make_rows = self.embedding.tabulated(points)
-        return GeometricBias(len(points), make_rows, EMBEDDING_CHUNK_ROWS,
+        return GeometricBias(len(points), make_rows,
+                             embedding_chunk_rows(len(points), self.embedding.embedding.d_model),
                              self._activation if self.lite else None)
 
     def forward(self, ref_points: torch.Tensor, src_points: torch.Tensor, ref_feats: torch.Tensor,

@@ -42,6 +42,11 @@ def grid_subsample(points: np.ndarray, lengths: np.ndarray, voxel_size: float
     return np.concatenate(parts, axis=0), np.array([len(p) for p in parts], dtype=np.int64)
 
 
+# Relative width (of radius + largest coordinate) of the shell around the search radius in
+# which the float32 distance test is re-done: float32 rounding of |s - q|^2 is far smaller.
+BOUNDARY_BAND = 1e-5
+
+
 def support_trees(supports: np.ndarray, s_lengths: np.ndarray) -> list[cKDTree]:
     """One KD-tree per cloud of a stacked batch (reusable across searches on the same stage)."""
     return [cKDTree(s.astype(np.float64)) for s in _split(supports, s_lengths)]
@@ -64,15 +69,18 @@ def radius_neighbors(queries: np.ndarray, supports: np.ndarray, q_lengths: np.nd
     s_offsets = np.concatenate([[0], np.cumsum(s_lengths)])
     for b, (q, s) in enumerate(zip(_split(queries, q_lengths), _split(supports, s_lengths))):
         k = min(limit, len(s))
-        _, idx = trees[b].query(
+        dist, idx = trees[b].query(
             q.astype(np.float64), k=k, distance_upper_bound=float(radius) * (1 + 1e-5) + 1e-7,
             workers=-1)
-        idx = idx.reshape(len(q), k)
+        dist, idx = dist.reshape(len(q), k), idx.reshape(len(q), k)
         valid = idx < len(s)
-        safe = np.where(valid, idx, 0)
-        diff = s[safe] - q[:, None, :]  # float32, the reference's distance arithmetic
-        d2 = diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1] + diff[..., 2] * diff[..., 2]
-        valid &= d2 < r2
+        # The reference's float32 distance test decides the thin shell where float32 and
+        # float64 can disagree; everywhere else the exact distance already does.
+        band = BOUNDARY_BAND * (float(radius) + (float(np.abs(s).max()) if len(s) else 0.0))
+        qi, hi = np.nonzero(valid & (dist > float(radius) - band))
+        diff = s[idx[qi, hi]] - q[qi]
+        d2 = diff[:, 0] * diff[:, 0] + diff[:, 1] * diff[:, 1] + diff[:, 2] * diff[:, 2]
+        valid[qi, hi] = d2 < r2
         idx = np.where(valid, idx + s_offsets[b], pad)
         # Points dropped by the float32 test sit at the end of their sorted row, except where
         # float64 and float32 order two boundary points differently: re-pack those rows.
