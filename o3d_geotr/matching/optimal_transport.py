@@ -31,13 +31,11 @@ def _safe_log(values: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
 
 def scaling_sinkhorn(scores: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor,
                      num_iterations: int) -> torch.Tensor:
-    # float64 under autograd (see LearnableLogOptimalTransport.forward); float32 suffices for
-    # the values alone, underflowing batches go to the log domain below.
-    z = scores.double() if torch.is_grad_enabled() else scores.float()
+    z = scores.double()
     valid = z > -INF / 2
     shift = torch.where(valid, z, torch.full_like(z, -torch.inf)).amax(dim=(1, 2), keepdim=True).detach()
     kernel = torch.where(valid, torch.exp(z - shift), torch.zeros_like(z))
-    mu, nu = torch.exp(log_mu.to(z.dtype)), torch.exp(log_nu.to(z.dtype))
+    mu, nu = torch.exp(log_mu.double()), torch.exp(log_nu.double())
     rows, cols = mu > 0, nu > 0
     b = torch.ones_like(nu)
     for _ in range(num_iterations):
