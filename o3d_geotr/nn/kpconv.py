@@ -34,14 +34,20 @@ def kernel_influences(q_points: torch.Tensor, s_points: torch.Tensor, neighbor_i
     """(M, H, K) linear influence max(0, 1 - |p_h - q - x_k| / sigma) (pads get 0).
 
     |o - x|^2 is expanded as |o|^2 - 2 o.x + |x|^2: one (M*H, 3) x (3, K) product instead of
-    an (M, H, K, 3) difference tensor.
+    an (M, H, K, 3) difference tensor. Rows go in cache-sized chunks: the element-wise passes
+    then run on cached data (stage 1 of the demo pair: 33 ms instead of 70 ms).
     """
     padded = torch.cat([s_points, s_points.new_full((1, 3), 1e6)], dim=0)
-    offsets = select_rows(padded, neighbor_indices) - q_points.unsqueeze(1)     # (M, H, 3)
-    sq = torch.matmul(offsets, kernel_points.T).mul_(-2.0)
-    sq += (offsets * offsets).sum(dim=2, keepdim=True)
-    sq += (kernel_points * kernel_points).sum(dim=1)
-    return sq.clamp_(min=0.0).sqrt_().mul_(-1.0 / sigma).add_(1.0).clamp_(min=0.0)
+    out = q_points.new_empty(len(neighbor_indices), neighbor_indices.shape[1], len(kernel_points))
+    sq_kernel = (kernel_points * kernel_points).sum(dim=1)
+    for start in range(0, len(neighbor_indices), KPCONV_CHUNK_ROWS):
+        rows = slice(start, start + KPCONV_CHUNK_ROWS)
+        offsets = select_rows(padded, neighbor_indices[rows]) - q_points[rows].unsqueeze(1)   # (m, H, 3)
+        sq = torch.matmul(offsets, kernel_points.T).mul_(-2.0)
+        sq += (offsets * offsets).sum(dim=2, keepdim=True)
+        sq += sq_kernel
+        out[rows] = sq.clamp_(min=0.0).sqrt_().mul_(-1.0 / sigma).add_(1.0).clamp_(min=0.0)
+    return out
 
 
 class InfluenceCache:

@@ -10,7 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import cKDTree
+import open3d as o3d
 
 
 def _split(points: np.ndarray, lengths: np.ndarray) -> list[np.ndarray]:
@@ -47,14 +47,45 @@ def grid_subsample(points: np.ndarray, lengths: np.ndarray, voxel_size: float
 BOUNDARY_BAND = 1e-5
 
 
-def support_trees(supports: np.ndarray, s_lengths: np.ndarray) -> list[cKDTree]:
-    """One KD-tree per cloud of a stacked batch (reusable across searches on the same stage)."""
-    return [cKDTree(s.astype(np.float64)) for s in _split(supports, s_lengths)]
+class SupportIndex:
+    """Open3D's KD-tree over one cloud (its hybrid search is about twice as fast as
+    scipy's cKDTree for these k-nearest-within-radius queries, and multithreaded)."""
+
+    def __init__(self, points: np.ndarray):
+        self.points = points
+        self.scale = float(np.abs(points).max()) if len(points) else 0.0
+        self._search = None
+        if len(points):
+            self._search = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(points))
+            self._search.hybrid_index()   # CPU: a KD-tree; the radius comes per query
+
+    def search(self, queries: np.ndarray, radius: float, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(M, k) indices of the k nearest points with d < radius (superset margin 1e-5),
+        nearest first, len(points) for none; and their squared distances."""
+        if self._search is None or not len(queries):
+            return np.full((len(queries), k), len(self.points)), np.full((len(queries), k), np.inf)
+        bound = float(radius) * (1 + 1e-5) + 1e-7
+        if k == 1:   # the plain nearest-neighbour search is ~4x faster than a hybrid one here
+            found, d2 = self._search.knn_search(o3d.core.Tensor(queries), 1)
+            found, d2 = found.numpy().astype(np.int64), d2.numpy()
+            missing = d2 >= bound * bound
+        else:
+            found, d2, _ = self._search.hybrid_search(o3d.core.Tensor(queries), bound, k)
+            found, d2 = found.numpy().astype(np.int64), d2.numpy()
+            missing = found < 0
+        found[missing] = len(self.points)
+        d2[missing] = np.inf
+        return found, d2
+
+
+def support_trees(supports: np.ndarray, s_lengths: np.ndarray) -> list[SupportIndex]:
+    """One search index per cloud of a stacked batch (reusable across searches on a stage)."""
+    return [SupportIndex(s) for s in _split(supports, s_lengths)]
 
 
 def radius_neighbors(queries: np.ndarray, supports: np.ndarray, q_lengths: np.ndarray,
                      s_lengths: np.ndarray, radius: float, limit: int,
-                     trees: list[cKDTree] | None = None) -> np.ndarray:
+                     trees: list[SupportIndex] | None = None) -> np.ndarray:
     """Neighbours of each query within its own cloud, strictly inside `radius`.
 
     Returns an (M, H) int64 table of indices into the stacked supports, sorted by distance,
@@ -68,22 +99,19 @@ def radius_neighbors(queries: np.ndarray, supports: np.ndarray, q_lengths: np.nd
     blocks, counts = [], []
     s_offsets = np.concatenate([[0], np.cumsum(s_lengths)])
     for b, (q, s) in enumerate(zip(_split(queries, q_lengths), _split(supports, s_lengths))):
-        k = min(limit, len(s))
-        dist, idx = trees[b].query(
-            q.astype(np.float64), k=k, distance_upper_bound=float(radius) * (1 + 1e-5) + 1e-7,
-            workers=-1)
-        dist, idx = dist.reshape(len(q), k), idx.reshape(len(q), k)
+        k = max(1, min(limit, len(s)))
+        idx, d2 = trees[b].search(q, radius, k)
         valid = idx < len(s)
-        # The reference's float32 distance test decides the thin shell where float32 and
-        # float64 can disagree; everywhere else the exact distance already does.
-        band = BOUNDARY_BAND * (float(radius) + (float(np.abs(s).max()) if len(s) else 0.0))
-        qi, hi = np.nonzero(valid & (dist > float(radius) - band))
+        # The reference's float32 distance test decides the thin shell where float32
+        # roundings can disagree; everywhere else the distance already does.
+        band = BOUNDARY_BAND * (float(radius) + trees[b].scale)
+        qi, hi = np.nonzero(valid & (d2 > (float(radius) - band) ** 2))
         diff = s[idx[qi, hi]] - q[qi]
-        d2 = diff[:, 0] * diff[:, 0] + diff[:, 1] * diff[:, 1] + diff[:, 2] * diff[:, 2]
-        valid[qi, hi] = d2 < r2
+        shell_d2 = diff[:, 0] * diff[:, 0] + diff[:, 1] * diff[:, 1] + diff[:, 2] * diff[:, 2]
+        valid[qi, hi] = shell_d2 < r2
         idx = np.where(valid, idx + s_offsets[b], pad)
         # Points dropped by the float32 test sit at the end of their sorted row, except where
-        # float64 and float32 order two boundary points differently: re-pack those rows.
+        # two roundings order two boundary points differently: re-pack those rows.
         gaps = np.nonzero((valid[:, 1:] & ~valid[:, :-1]).any(axis=1))[0]
         if len(gaps):
             order = np.argsort(~valid[gaps], axis=1, kind="stable")
