@@ -161,7 +161,8 @@ class GeometricStructureEmbedding(nn.Module):
         if d_max / TABLE_STEP < MAX_TABLE_ENTRIES:
             d_table = self._table("distance", self.proj_d, d_max)
         else:
-            def d_table(x: torch.Tensor, scratch: torch.Tensor | None = None) -> torch.Tensor:
+            def d_table(x: torch.Tensor, out: torch.Tensor | None = None,
+                        scratch: torch.Tensor | None = None) -> torch.Tensor:
                 return self.proj_d(self.embedding(x))   # direct: a table would be too large
         a_table = self._table("angle", self.proj_a, 180.0 / self.sigma_a)
         buffers: list[torch.Tensor] = []   # (accumulator, lookup, scratch), reused across blocks
@@ -187,7 +188,8 @@ class GeometricStructureEmbedding(nn.Module):
                     reduced = torch.add(reduced, a_table(x, lookup, tmp), out=acc)
             if self.reduction_a == "mean":
                 reduced = reduced / angles.shape[-1]
-            block = d_table(dist[rows] / self.sigma_d, scratch=tmp)
-            return block.add_(reduced)
+            # The distance term goes to a cached buffer too: the fresh (uncached) block is
+            # written once, by the final sum.
+            return torch.add(d_table(dist[rows] / self.sigma_d, lookup, tmp), reduced)
 
         return dist, knn, make_rows
