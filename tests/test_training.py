@@ -379,3 +379,26 @@ def test_export_weights_then_fine_tune_from_them(synth_data, tmp_path):
         other.start(torch.load(exported, weights_only=True))
     bad = CliRunner().invoke(main, ["export-weights", str(tmp_path / "nothing"), str(tmp_path / "x.pth")])
     assert bad.exit_code == 2 and "not found" in bad.output and not (tmp_path / "x.pth").exists()
+
+
+def test_export_weights_with_inference_settings(synth_data, tmp_path):
+    """--inference overrides inference-only config keys (recorded in the provenance); training
+    keys and malformed JSON are refused without writing anything."""
+    trainer = _trainer(synth_data, tmp_path / "run", steps=1)
+    trainer.start()
+    trainer.run()
+    exported = tmp_path / "tuned.pth"
+    settings = '{"num_correspondences": 64, "lgr": {"acceptance_radius": 0.2}}'
+    result = CliRunner().invoke(main, ["export-weights", str(tmp_path / "run"), str(exported),
+                                       "--inference", settings])
+    assert result.exit_code == 0, result.output
+    model = load_model(exported)
+    assert model.model.cfg.num_correspondences == 64 and model.model.cfg.lgr.acceptance_radius == 0.2
+    assert model.model.cfg.lgr.k == trainer.model_cfg.lgr.k
+    assert torch.load(exported, weights_only=True)["provenance"]["inference_settings"] == json.loads(settings)
+    for bad, message in (('{"hidden_dim": 64}', "not inference-only"), ("{nope", "not valid JSON"),
+                         ('{"lgr": {"radius": 1}}', "radius")):
+        out = tmp_path / "bad.pth"
+        result = CliRunner().invoke(main, ["export-weights", str(tmp_path / "run"), str(out),
+                                           "--inference", bad])
+        assert result.exit_code == 2 and message in result.output and not out.exists(), result.output

@@ -177,15 +177,13 @@ class GeometricStructureEmbedding(nn.Module):
         def make_rows(rows: slice) -> torch.Tensor:
             angles = triplet_angles(points, rows, knn) * self.factor_a        # (r, N, k)
             acc, lookup, tmp = scratch(angles[..., 0].numel())
-            reduced = None
-            for x in angles.unbind(dim=-1):       # one neighbour at a time keeps blocks small
-                if reduced is None:
-                    reduced = a_table(x, acc, tmp)
-                    acc = None if acc is None else reduced
-                elif self.reduction_a == "max":
-                    reduced = torch.maximum(reduced, a_table(x, lookup, tmp), out=acc)
-                else:
-                    reduced = torch.add(reduced, a_table(x, lookup, tmp), out=acc)
+            combine = torch.maximum if self.reduction_a == "max" else torch.add
+            # One neighbour at a time keeps blocks small; in no-grad mode the running
+            # reduction stays in the accumulator buffer (out= aliasing its input).
+            neighbours = angles.unbind(dim=-1)
+            reduced = a_table(neighbours[0], acc, tmp)
+            for x in neighbours[1:]:
+                reduced = combine(reduced, a_table(x, lookup, tmp), out=None if acc is None else reduced)
             if self.reduction_a == "mean":
                 reduced = reduced / angles.shape[-1]
             # The distance term goes to a cached buffer too: the fresh (uncached) block is

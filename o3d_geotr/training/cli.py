@@ -155,11 +155,19 @@ def train_command(config_spec, data, run_dir, steps, device, resume, init_weight
 @click.command("export-weights")
 @click.argument("run", type=click.Path(path_type=Path))
 @click.argument("out", type=click.Path(path_type=Path))
-def export_command(run: Path, out: Path) -> None:
+@click.option("--inference", default=None, metavar="JSON",
+              help='Inference-only settings tuned on validation data, e.g. '
+                   '\'{"num_correspondences": 1024, "lgr": {"acceptance_radius": 0.2}}\'.')
+def export_command(run: Path, out: Path, inference: str | None) -> None:
     """Write the inference weights of training RUN (folder or checkpoint.pth) to OUT, for
     `load_model(OUT)` / `--model OUT` (model, config, neighbour limits, provenance)."""
     try:
-        path = export_weights(run, out)
+        settings = json.loads(inference) if inference else None
+        if settings is not None and not isinstance(settings, dict):
+            raise ValueError("--inference must be a JSON object")
+        path = export_weights(run, out, settings)
+    except json.JSONDecodeError as err:
+        raise click.UsageError(f"--inference is not valid JSON: {err}") from None
     except ValueError as err:
         raise click.UsageError(str(err)) from None
     click.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")

@@ -11,9 +11,13 @@ import torch
 from pipelines.io_formats import atomic_path
 
 from ..checkpoint import read_checkpoint
+from ..config import config_from_dict
 from .state import CHECKPOINT
 
 PROVENANCE_KEYS = ("step", "training")
+#: Model config keys that only change inference (no weight depends on them): settings tuned
+#: on validation data after training may override them at export.
+INFERENCE_KEYS = ("num_correspondences", "dual_normalization", "num_sinkhorn_iterations")
 
 
 def inference_weights(checkpoint: dict) -> dict:
@@ -29,12 +33,33 @@ def inference_weights(checkpoint: dict) -> dict:
                            "last_validation": validation[-1] if validation else None}}
 
 
-def export_weights(run: str | os.PathLike, out: str | os.PathLike) -> Path:
-    """Write the inference weights of `run` (a run folder or its checkpoint file) to `out`."""
+def with_inference_settings(weights: dict, settings: dict) -> dict:
+    """`weights` with inference-only config keys replaced (INFERENCE_KEYS, and "lgr": {...}
+    for local-to-global registration keys); recorded in the provenance."""
+    unknown = sorted(set(settings) - set(INFERENCE_KEYS) - {"lgr"})
+    if unknown:
+        raise ValueError(f"not inference-only settings: {', '.join(unknown)} (allowed: "
+                         f"{', '.join(INFERENCE_KEYS)}, lgr)")
+    config = {**weights["config"], **{k: v for k, v in settings.items() if k != "lgr"}}
+    config["lgr"] = {**config.get("lgr", {}), **settings.get("lgr", {})}
+    try:
+        config_from_dict(config)   # unknown lgr keys fail here, not at load time
+    except TypeError as err:
+        raise ValueError(f"bad inference settings: {err}") from None
+    return {**weights, "config": config,
+            "provenance": {**weights["provenance"], "inference_settings": settings}}
+
+
+def export_weights(run: str | os.PathLike, out: str | os.PathLike,
+                   inference: dict | None = None) -> Path:
+    """Write the inference weights of `run` (a run folder or its checkpoint file) to `out`,
+    with `inference` settings (see `with_inference_settings`) if given."""
     source = Path(run)
     if source.is_dir():
         source = source / CHECKPOINT
     weights = inference_weights(read_checkpoint(source))
+    if inference:
+        weights = with_inference_settings(weights, inference)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(out) as tmp:
