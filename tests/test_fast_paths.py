@@ -289,3 +289,17 @@ def test_running_maxpool_equals_max_over_gathered_neighbours():
     neighbors = torch.randint(0, 101, (40, 9), generator=gen)     # 100 = pad (zero features)
     expected = kpconv.gather_rows(feats, neighbors).max(dim=1)[0]
     assert torch.equal(maxpool(feats, neighbors), expected)
+
+
+def test_grouped_inlier_counts_equal_one_batched_pass(monkeypatch):
+    from o3d_geotr.registration import lgr
+    from o3d_geotr.registration.procrustes import apply_transform
+    gen = torch.Generator().manual_seed(40)
+    src = torch.rand(500, 3, generator=gen)
+    ref = src + 0.05 * torch.randn(500, 3, generator=gen)
+    transforms = torch.eye(4).repeat(37, 1, 1)
+    transforms[:, :3, 3] = 0.03 * torch.randn(37, 3, generator=gen)
+    expected = (torch.linalg.norm(ref.unsqueeze(0) - apply_transform(src.unsqueeze(0), transforms),
+                                  dim=2) < 0.08).sum(dim=1)
+    monkeypatch.setattr(lgr, "LGR_GROUP_ELEMENTS", 3 * 500 * 5)      # groups of 5 hypotheses
+    assert torch.equal(lgr.inlier_counts(ref, src, transforms, 0.08), expected)

@@ -9,6 +9,9 @@ import torch
 
 from .procrustes import apply_transform, weighted_procrustes
 
+# Residual entries (hypotheses x correspondences x 3) verified at once: about 1 MB of float32.
+LGR_GROUP_ELEMENTS = 2 ** 18
+
 
 @dataclass
 class LGRConfig:
@@ -38,6 +41,20 @@ def correspondence_matrix(score_mat: torch.Tensor, ref_masks: torch.Tensor, src_
 def inlier_scores(ref_points, src_points, scores, transform, radius: float) -> torch.Tensor:
     residuals = torch.linalg.norm(ref_points - apply_transform(src_points, transform), dim=-1)
     return scores * (residuals < radius).to(scores.dtype)
+
+
+def inlier_counts(ref_points: torch.Tensor, src_points: torch.Tensor, transforms: torch.Tensor,
+                  radius: float) -> torch.Tensor:
+    """(H,) number of correspondences within `radius` under each of the (H, 4, 4) transforms.
+
+    Hypotheses go in groups whose (group, C, 3) residuals stay in the CPU cache; each
+    residual is computed exactly as `inlier_scores` does.
+    """
+    group = max(1, LGR_GROUP_ELEMENTS // max(1, 3 * len(src_points)))
+    counts = [(torch.linalg.norm(ref_points - apply_transform(src_points, transforms[start:start + group]),
+                                 dim=-1) < radius).sum(dim=1)
+              for start in range(0, len(transforms), group)]
+    return torch.cat(counts)
 
 
 def local_hypotheses(ref_points, src_points, scores, patch_of, num_patches: int, threshold: int
@@ -89,10 +106,8 @@ def local_to_global_registration(ref_knn_points: torch.Tensor, src_knn_points: t
     hypotheses = local_hypotheses(ref_corr, src_corr, corr_scores, patch, len(corr_mat),
                                   cfg.correspondence_threshold)
     if len(hypotheses) > 0:
-        aligned = apply_transform(ver_src.unsqueeze(0), hypotheses)
-        inliers = torch.linalg.norm(ver_ref.unsqueeze(0) - aligned, dim=2) < cfg.acceptance_radius
-        best = inliers.sum(dim=1).argmax()
-        cur_scores = ver_scores * inliers[best].to(ver_scores.dtype)
+        best = hypotheses[inlier_counts(ver_ref, ver_src, hypotheses, cfg.acceptance_radius).argmax()]
+        cur_scores = inlier_scores(ver_ref, ver_src, ver_scores, best, cfg.acceptance_radius)
     else:  # degenerate: start from all correspondences
         transform = weighted_procrustes(ver_src, ver_ref, ver_scores)
         cur_scores = inlier_scores(ver_ref, ver_src, ver_scores, transform, cfg.acceptance_radius)
