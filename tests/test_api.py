@@ -196,3 +196,15 @@ def test_every_config_registers_end_to_end(golden_state_dict, golden_vectors, co
     assert np.all(np.isfinite(corr.transformation)) and len(corr.scores) > 0
     assert len(model.neighbor_limits) == model.cfg.num_stages
     assert min(corr.counts["source_superpoints"], corr.counts["target_superpoints"]) >= 4
+
+
+def test_malloc_tuning_applies_once_and_can_be_switched_off(monkeypatch):
+    from o3d_geotr import allocator
+    monkeypatch.setattr(allocator, "_tuned", None)
+    monkeypatch.setenv("O3D_GEOTR_MALLOC_TUNING", "0")
+    assert allocator.tune_malloc() is False
+    monkeypatch.setattr(allocator, "_tuned", None)
+    monkeypatch.delenv("O3D_GEOTR_MALLOC_TUNING")
+    assert allocator.tune_malloc() is True       # glibc (this project's platforms)
+    monkeypatch.setenv("O3D_GEOTR_MALLOC_TUNING", "0")
+    assert allocator.tune_malloc() is True       # decided once per process
