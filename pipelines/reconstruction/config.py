@@ -23,6 +23,8 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "depth_min": 0.3,                 # metres
     "depth_max": 3.0,                 # metres; deeper pixels are ignored
     "depth_diff_max": 0.07,           # odometry correspondence depth gap, metres
+    "odometry_icp_max_deviation": 0.02,  # (new) depth ICP replaces RGB-D odometry that
+                                      # disagrees with it by more (metres at 1 m); 0: off
     "frame_rate": 30.0,               # (new) Hz, for TUM timestamps (frame index / rate)
     # Stage 1: fragments
     "n_frames_per_fragment": 100,
@@ -94,6 +96,9 @@ def validate_config(config: Mapping[str, Any]) -> dict[str, Any]:
                              "ransac_max_iteration",
                              "preference_loop_closure_odometry",
                              "preference_loop_closure_registration"))
+    deviation = merged["odometry_icp_max_deviation"]
+    if isinstance(deviation, bool) or not isinstance(deviation, (int, float)) or deviation < 0:
+        raise ValueError("odometry_icp_max_deviation must be >= 0 (0 turns the depth ICP check off)")
     for key in ("n_frames_per_fragment", "n_keyframes_per_n_frame", "block_count",
                 "ransac_max_iteration", "seed"):
         if isinstance(merged[key], bool) or not isinstance(merged[key], int):

@@ -1,7 +1,8 @@
 """Stage 1: fragments from an RGB-D sequence.
 
-Per fragment of `n_frames_per_fragment` frames: RGB-D odometry between consecutive frames and
-between keyframes (every `n_keyframes_per_n_frame`-th frame, initialised from the odometry
+Per fragment of `n_frames_per_fragment` frames: RGB-D odometry (checked by depth ICP, see
+`odometry.py`) between consecutive frames and between keyframes (every
+`n_keyframes_per_n_frame`-th frame, initialised from the odometry
 chain), a fragment pose graph optimised with line processes, and TSDF fusion of its frames
 (VoxelBlockGrid) into a coloured point cloud in the frame of its first camera.
 """
@@ -15,12 +16,11 @@ import open3d as o3d
 
 from .geometry_files import read_pose_graph, write_point_cloud, write_pose_graph
 from .inputs import RGBDSequence, read_frame
-from .numerics import quantize_information, quantize_transform
+from .odometry import CheckedOdometry
 from .optimization import count_loop_closures, optimize_pose_graph
 from .tsdf import TSDFVolume
 
 reg = o3d.pipelines.registration
-odometry = o3d.pipelines.odometry
 
 FRAGMENT_POSE_GRAPH = "fragments/fragment_{:03d}.json"
 FRAGMENT_POSE_GRAPH_OPTIMIZED = "fragments/fragment_optimized_{:03d}.json"
@@ -33,37 +33,16 @@ def fragment_frame_ranges(n_frames: int, n_frames_per_fragment: int) -> list[ran
             for start in range(0, n_frames, n_frames_per_fragment)]
 
 
-def read_rgbd_image(sequence: RGBDSequence, index: int,
-                    config: Mapping[str, Any]) -> o3d.geometry.RGBDImage:
-    """Frame `index` as an intensity RGBDImage for odometry (depth in metres, truncated)."""
-    color, depth = read_frame(sequence, index)
-    return o3d.geometry.RGBDImage.create_from_color_and_depth(
-        color, depth, depth_scale=sequence.depth_scale, depth_trunc=config["depth_max"],
-        convert_rgb_to_intensity=True)
-
-
-def rgbd_odometry(sequence: RGBDSequence, source: int, target: int, init: np.ndarray,
-                  config: Mapping[str, Any]) -> tuple[bool, np.ndarray, np.ndarray]:
-    """Hybrid (photometric + geometric) RGB-D odometry: (success, source->target, information)."""
-    option = odometry.OdometryOption(depth_diff_max=config["depth_diff_max"],
-                                     depth_min=config["depth_min"],
-                                     depth_max=config["depth_max"])
-    success, transformation, information = odometry.compute_rgbd_odometry(
-        read_rgbd_image(sequence, source, config), read_rgbd_image(sequence, target, config),
-        sequence.intrinsic, init, odometry.RGBDOdometryJacobianFromHybridTerm(), option)
-    return bool(success), quantize_transform(transformation), quantize_information(information)
-
-
 def make_fragment_pose_graph(sequence: RGBDSequence, frames: range,
                              config: Mapping[str, Any]) -> tuple[reg.PoseGraph, dict[str, int]]:
     """Odometry chain plus keyframe loop closures; nodes are camera-to-fragment poses."""
+    rgbd_odometry = CheckedOdometry(sequence, config)
     pose_graph = reg.PoseGraph()
     pose_graph.nodes.append(reg.PoseGraphNode(np.identity(4)))
     world_to_camera = np.identity(4)
     failures = 0
     for local, frame in enumerate(frames[:-1]):
-        success, transformation, information = rgbd_odometry(
-            sequence, frame, frame + 1, np.identity(4), config)
+        success, transformation, information = rgbd_odometry(frame, frame + 1, np.identity(4))
         if not success:
             failures += 1
             transformation = np.identity(4)
@@ -79,12 +58,12 @@ def make_fragment_pose_graph(sequence: RGBDSequence, frames: range,
                 continue
             init = (np.linalg.inv(pose_graph.nodes[target].pose)
                     @ pose_graph.nodes[source].pose)
-            success, transformation, information = rgbd_odometry(
-                sequence, frames[source], frames[target], init, config)
+            success, transformation, information = rgbd_odometry(frames[source], frames[target], init)
             if success:
                 pose_graph.edges.append(reg.PoseGraphEdge(source, target, transformation,
                                                           information, uncertain=True))
     stats = {"frames": len(frames), "odometry_failures": failures,
+             "odometry_replaced_by_icp": rgbd_odometry.replaced,
              "keyframe_loop_closures": count_loop_closures(pose_graph)}
     return pose_graph, stats
 

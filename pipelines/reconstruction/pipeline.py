@@ -21,9 +21,10 @@ from .atomic import write_json_atomic
 from .backends import check_backend
 from .config import read_config_file, unused_open3d_keys, validate_config
 from .fragments import (FRAGMENT_POINT_CLOUD, FRAGMENT_POSE_GRAPH_OPTIMIZED,
-                        fragment_frame_ranges, fragment_poses, make_fragment, rgbd_odometry)
+                        fragment_frame_ranges, fragment_poses, make_fragment)
 from .geometry_files import read_pose_graph, write_pose_graph
 from .inputs import FragmentSet, RGBDSequence, discover_input, read_fragment
+from .odometry import CheckedOdometry
 from .optimization import count_loop_closures, optimize_pose_graph
 from .pair_cache import PairCache, digest_of
 from .refinement import refine_pose_graph
@@ -142,6 +143,7 @@ def make_fragments(run: _Run) -> dict[str, Any]:
             stats.append(done)
     return {"fragments": len(ranges), "frames": len(sequence),
             "odometry_failures": sum(s["odometry_failures"] for s in stats),
+            "odometry_replaced_by_icp": sum(s.get("odometry_replaced_by_icp", 0) for s in stats),
             "keyframe_loop_closures": sum(s["keyframe_loop_closures"] for s in stats),
             "keyframe_loop_closures_kept": sum(s["keyframe_loop_closures_kept"] for s in stats),
             "fragment_points": [s["points"] for s in stats]}
@@ -150,11 +152,11 @@ def make_fragments(run: _Run) -> dict[str, Any]:
 def _odometry_between_fragments(run: _Run) -> Callable[[int], np.ndarray]:
     """Initial guess s -> s+1: odometry from fragment s's last frame to s+1's first frame."""
     ranges = fragment_frame_ranges(len(run.source), run.config["n_frames_per_fragment"])
+    rgbd_odometry = CheckedOdometry(run.source, run.config)
 
     def init(s: int) -> np.ndarray:
         last_in_fragment = fragment_poses(run.out, s)[-1]
-        success, last_to_next, _ = rgbd_odometry(run.source, ranges[s][-1], ranges[s + 1][0],
-                                                 np.identity(4), run.config)
+        success, last_to_next, _ = rgbd_odometry(ranges[s][-1], ranges[s + 1][0], np.identity(4))
         step = last_to_next if success else np.identity(4)
         return step @ np.linalg.inv(last_in_fragment)
     return init

@@ -1,0 +1,104 @@
+"""Frame-to-frame odometry for stage 1: Open3D's hybrid RGB-D odometry, checked by depth ICP.
+
+On views dominated by large plain walls with quantised depth, the hybrid (photometric +
+geometric) odometry can slide 5-8 cm per frame for ~1 cm of true motion, even when started
+at the true motion (measured on the synthetic generator's sequences), and a fragment fused
+with such a chain is bent beyond repair by later stages. Point-to-plane ICP on the two depth
+clouds, started from the odometry estimate, is within ~0.6 cm there. So each odometry
+result is refined by that ICP; where the two disagree by more than
+`odometry_icp_max_deviation` the ICP result (and its geometric information matrix) replaces
+it, else the odometry result is kept (it is the better one when both agree: it also uses colour).
+"""
+from __future__ import annotations
+
+from typing import Any, Mapping
+
+import numpy as np
+import open3d as o3d
+
+from .inputs import RGBDSequence, read_frame
+from .numerics import quantize_information, quantize_transform
+
+reg = o3d.pipelines.registration
+odometry = o3d.pipelines.odometry
+
+# Depth clouds for the check: voxel (metres), normal radius and ICP distance in voxels.
+CHECK_VOXEL = 0.01
+NORMAL_RADIUS_VOXELS = 5
+ICP_DISTANCE_VOXELS = 5
+ICP_ITERATIONS = 30
+
+
+def read_rgbd_image(sequence: RGBDSequence, index: int,
+                    config: Mapping[str, Any]) -> o3d.geometry.RGBDImage:
+    """Frame `index` as an intensity RGBDImage for odometry (depth in metres, truncated)."""
+    color, depth = read_frame(sequence, index)
+    return o3d.geometry.RGBDImage.create_from_color_and_depth(
+        color, depth, depth_scale=sequence.depth_scale, depth_trunc=config["depth_max"],
+        convert_rgb_to_intensity=True)
+
+
+def depth_cloud(sequence: RGBDSequence, index: int, config: Mapping[str, Any]) -> o3d.geometry.PointCloud:
+    """Frame `index`'s depth as a voxelised point cloud with normals (camera frame)."""
+    _, depth = read_frame(sequence, index)
+    cloud = o3d.geometry.PointCloud.create_from_depth_image(
+        depth, sequence.intrinsic, depth_scale=sequence.depth_scale, depth_trunc=config["depth_max"])
+    cloud = cloud.voxel_down_sample(CHECK_VOXEL)
+    cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
+        radius=NORMAL_RADIUS_VOXELS * CHECK_VOXEL, max_nn=30))
+    return cloud
+
+
+def transform_deviation(a: np.ndarray, b: np.ndarray, radius: float = 1.0) -> float:
+    """How far two rigid transforms move points within `radius` metres of the camera apart
+    (translation difference + rotation angle x radius), in metres."""
+    delta = np.linalg.inv(a) @ b
+    angle = np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1.0, 1.0))
+    return float(np.linalg.norm(delta[:3, 3]) + angle * radius)
+
+
+class CheckedOdometry:
+    """Odometry between frames of one sequence, with depth clouds kept for reuse."""
+
+    def __init__(self, sequence: RGBDSequence, config: Mapping[str, Any]):
+        self.sequence, self.config = sequence, config
+        self._clouds: dict[int, o3d.geometry.PointCloud] = {}
+        self.replaced = 0    # results where depth ICP replaced the RGB-D odometry
+
+    def _cloud(self, index: int) -> o3d.geometry.PointCloud:
+        if index not in self._clouds:
+            if len(self._clouds) > 8:          # frames are visited in order: keep a few
+                self._clouds.pop(min(self._clouds))
+            self._clouds[index] = depth_cloud(self.sequence, index, self.config)
+        return self._clouds[index]
+
+    def rgbd(self, source: int, target: int, init: np.ndarray) -> tuple[bool, np.ndarray, np.ndarray]:
+        """Hybrid RGB-D odometry: (success, source -> target, information)."""
+        option = odometry.OdometryOption(depth_diff_max=self.config["depth_diff_max"],
+                                         depth_min=self.config["depth_min"],
+                                         depth_max=self.config["depth_max"])
+        success, transformation, information = odometry.compute_rgbd_odometry(
+            read_rgbd_image(self.sequence, source, self.config),
+            read_rgbd_image(self.sequence, target, self.config),
+            self.sequence.intrinsic, init, odometry.RGBDOdometryJacobianFromHybridTerm(), option)
+        return bool(success), np.asarray(transformation), np.asarray(information)
+
+    def __call__(self, source: int, target: int, init: np.ndarray
+                 ) -> tuple[bool, np.ndarray, np.ndarray]:
+        """Checked odometry (success, source -> target, information), quantised for
+        reproducible files."""
+        success, transformation, information = self.rgbd(source, target, init)
+        max_deviation = self.config["odometry_icp_max_deviation"]
+        if success and max_deviation > 0:     # failures stay failures (the caller's rule)
+            src, tgt = self._cloud(source), self._cloud(target)
+            distance = ICP_DISTANCE_VOXELS * CHECK_VOXEL
+            result = reg.registration_icp(src, tgt, distance, transformation,
+                                          reg.TransformationEstimationPointToPlane(),
+                                          reg.ICPConvergenceCriteria(max_iteration=ICP_ITERATIONS))
+            refined = np.asarray(result.transformation)
+            if result.fitness > 0 and transform_deviation(refined, transformation) > max_deviation:
+                transformation = refined
+                information = np.asarray(reg.get_information_matrix_from_point_clouds(
+                    src, tgt, distance, refined))
+                self.replaced += 1
+        return success, quantize_transform(transformation), quantize_information(information)
