@@ -27,6 +27,8 @@ CHECK_VOXEL = 0.01
 NORMAL_RADIUS_VOXELS = 5
 ICP_DISTANCE_VOXELS = 5
 ICP_ITERATIONS = 30
+# Depth clouds kept: a whole default fragment (100 frames), so keyframe pairs reuse them too.
+CLOUD_CACHE_SIZE = 100
 
 
 def read_rgbd_image(sequence: RGBDSequence, index: int,
@@ -67,7 +69,7 @@ class CheckedOdometry:
 
     def _cloud(self, index: int) -> o3d.geometry.PointCloud:
         if index not in self._clouds:
-            if len(self._clouds) > 8:          # frames are visited in order: keep a few
+            if len(self._clouds) >= CLOUD_CACHE_SIZE:   # frames come in order: drop the oldest
                 self._clouds.pop(min(self._clouds))
             self._clouds[index] = depth_cloud(self.sequence, index, self.config)
         return self._clouds[index]
