@@ -4,7 +4,7 @@ On views dominated by large plain walls with quantised depth, the hybrid (photom
 geometric) odometry can slide 5-8 cm per frame for ~1 cm of true motion, even when started
 at the true motion (measured on the synthetic generator's sequences), and a fragment fused
 with such a chain is bent beyond repair by later stages. Point-to-plane ICP on the two depth
-clouds, started from the odometry estimate, is within ~0.6 cm there. So each odometry
+clouds, started from the odometry estimate, is within ~0.6 cm there (2 cm voxels). So each odometry
 result is refined by that ICP; where the two disagree by more than
 `odometry_icp_max_deviation` the ICP result (and its geometric information matrix) replaces
 it, else the odometry result is kept (it is the better one when both agree: it also uses colour).
@@ -23,9 +23,10 @@ reg = o3d.pipelines.registration
 odometry = o3d.pipelines.odometry
 
 # Depth clouds for the check: voxel (metres), normal radius and ICP distance in voxels.
-CHECK_VOXEL = 0.01
-NORMAL_RADIUS_VOXELS = 5
-ICP_DISTANCE_VOXELS = 5
+# 2 cm beat 1 cm on the plain-wall sequence (30 frames: mean error 6.0 vs 7.8 mm, half the time).
+CHECK_VOXEL = 0.02
+NORMAL_RADIUS_VOXELS = 3
+ICP_DISTANCE_VOXELS = 2.5
 ICP_ITERATIONS = 30
 # Depth clouds kept: a whole default fragment (100 frames), so keyframe pairs reuse them too.
 CLOUD_CACHE_SIZE = 100
