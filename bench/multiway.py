@@ -118,6 +118,9 @@ def verdicts(results: dict) -> list[str]:
                   and "ate_rmse" in r]
         if "ate_rmse" not in learned:
             lines.append(f"{sequence}: geotransformer not run ({learned.get('unavailable')})")
+        elif not others:
+            lines.append(f"{sequence}: geotransformer ATE {learned['ate_rmse']:.4f} m "
+                         "(no classical back-end in this run to compare with)")
         else:
             better = all(learned["ate_rmse"] < other for other in others)
             lines.append(f"{sequence}: geotransformer ATE {learned['ate_rmse']:.4f} m "
