@@ -69,7 +69,11 @@ def config_from_dict(data: dict) -> GeoTransformerConfig:
     unknown = sorted(set(data) - known)
     if unknown:
         raise ValueError(f"unknown model config keys: {', '.join(unknown)}")
-    data["lgr"] = LGRConfig(**data.get("lgr", {}))
+    lgr = dict(data.get("lgr", {}))
+    unknown_lgr = sorted(set(lgr) - {f.name for f in dataclasses.fields(LGRConfig)})
+    if unknown_lgr:
+        raise ValueError(f"unknown lgr config keys: {', '.join(unknown_lgr)}")
+    data["lgr"] = LGRConfig(**lgr)
     for key in ("neighbor_limits", "blocks"):
         if data.get(key) is not None:
             data[key] = tuple(data[key])

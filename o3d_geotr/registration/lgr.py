@@ -38,23 +38,22 @@ def correspondence_matrix(score_mat: torch.Tensor, ref_masks: torch.Tensor, src_
     return corr & (ref_masks.unsqueeze(2) & src_masks.unsqueeze(1))
 
 
+def inliers(ref_points, src_points, transform, radius: float) -> torch.Tensor:
+    """Correspondences within `radius` under a (4, 4) or each of (H, 4, 4) transforms."""
+    return torch.linalg.norm(ref_points - apply_transform(src_points, transform), dim=-1) < radius
+
+
 def inlier_scores(ref_points, src_points, scores, transform, radius: float) -> torch.Tensor:
-    residuals = torch.linalg.norm(ref_points - apply_transform(src_points, transform), dim=-1)
-    return scores * (residuals < radius).to(scores.dtype)
+    return scores * inliers(ref_points, src_points, transform, radius).to(scores.dtype)
 
 
 def inlier_counts(ref_points: torch.Tensor, src_points: torch.Tensor, transforms: torch.Tensor,
                   radius: float) -> torch.Tensor:
-    """(H,) number of correspondences within `radius` under each of the (H, 4, 4) transforms.
-
-    Hypotheses go in groups whose (group, C, 3) residuals stay in the CPU cache; each
-    residual is computed exactly as `inlier_scores` does.
-    """
+    """(H,) number of correspondences within `radius` under each of the (H, 4, 4) transforms;
+    hypotheses go in groups whose (group, C, 3) residuals stay in the CPU cache."""
     group = max(1, LGR_GROUP_ELEMENTS // max(1, 3 * len(src_points)))
-    counts = [(torch.linalg.norm(ref_points - apply_transform(src_points, transforms[start:start + group]),
-                                 dim=-1) < radius).sum(dim=1)
-              for start in range(0, len(transforms), group)]
-    return torch.cat(counts)
+    return torch.cat([inliers(ref_points, src_points, transforms[start:start + group], radius).sum(dim=1)
+                      for start in range(0, len(transforms), group)])
 
 
 def local_hypotheses(ref_points, src_points, scores, patch_of, num_patches: int, threshold: int

@@ -42,10 +42,7 @@ def with_inference_settings(weights: dict, settings: dict) -> dict:
                          f"{', '.join(INFERENCE_KEYS)}, lgr)")
     config = {**weights["config"], **{k: v for k, v in settings.items() if k != "lgr"}}
     config["lgr"] = {**config.get("lgr", {}), **settings.get("lgr", {})}
-    try:
-        config_from_dict(config)   # unknown lgr keys fail here, not at load time
-    except TypeError as err:
-        raise ValueError(f"bad inference settings: {err}") from None
+    config_from_dict(config)   # unknown lgr keys fail here, not at load time
     return {**weights, "config": config,
             "provenance": {**weights["provenance"], "inference_settings": settings}}
 

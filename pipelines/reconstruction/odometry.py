@@ -16,6 +16,7 @@ from typing import Any, Mapping
 import numpy as np
 import open3d as o3d
 
+from ..evaluation.pairs import rotation_error_degrees, translation_error
 from .inputs import RGBDSequence, read_frame
 from .numerics import quantize_information, quantize_transform
 
@@ -55,9 +56,7 @@ def depth_cloud(sequence: RGBDSequence, index: int, config: Mapping[str, Any]) -
 def transform_deviation(a: np.ndarray, b: np.ndarray, radius: float = 1.0) -> float:
     """How far two rigid transforms move points within `radius` metres of the camera apart
     (translation difference + rotation angle x radius), in metres."""
-    delta = np.linalg.inv(a) @ b
-    angle = np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1.0, 1.0))
-    return float(np.linalg.norm(delta[:3, 3]) + angle * radius)
+    return translation_error(a, b) + np.radians(rotation_error_degrees(a, b)) * radius
 
 
 class CheckedOdometry:
