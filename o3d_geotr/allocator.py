@@ -1,4 +1,4 @@
-"""Process-wide glibc malloc settings for fast CPU inference.
+"""Process-wide glibc malloc settings for fast CPU inference and training.
 
 PyTorch's CPU tensors come from glibc malloc, which by default gives large freed blocks back
 to the kernel. Every registration then touches hundreds of MB of fresh pages again: on the

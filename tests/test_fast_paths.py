@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 import torch
 
-from o3d_geotr.matching import patches
+from o3d_geotr.matching import optimal_transport, patches
 from o3d_geotr.matching.optimal_transport import LearnableLogOptimalTransport, log_sinkhorn, scaling_sinkhorn
 from o3d_geotr.nn import attention, embedding, kpconv
 from o3d_geotr.nn.embedding import GeometricStructureEmbedding, pairwise_sq_distances
@@ -115,9 +115,11 @@ def test_scaling_sinkhorn_equals_log_domain(scale):
     assert float((fast.double()[valid] - exact[valid]).abs().max()) < tolerance
 
 
-def test_scaling_sinkhorn_gradient_equals_log_domain():
+@pytest.mark.parametrize("group_bytes", [optimal_transport.SINKHORN_GROUP_BYTES, 1])   # 1: a group per patch
+def test_scaling_sinkhorn_gradient_equals_log_domain(group_bytes, monkeypatch):
     """Training runs the scaling form through autograd: same loss gradient as the reference's
-    log-domain iteration (masked rows and columns included), and no NaN."""
+    log-domain iteration (masked rows and columns included, one group or many), and no NaN."""
+    monkeypatch.setattr(optimal_transport, "SINKHORN_GROUP_BYTES", group_bytes)
     scores, rows, cols = random_ot_inputs(12)
     weights = torch.randn(6, 21, 18, generator=torch.Generator().manual_seed(13))
     grads = []
@@ -289,6 +291,8 @@ def test_running_maxpool_equals_max_over_gathered_neighbours():
     neighbors = torch.randint(0, 101, (40, 9), generator=gen)     # 100 = pad (zero features)
     expected = kpconv.gather_rows(feats, neighbors).max(dim=1)[0]
     assert torch.equal(maxpool(feats, neighbors), expected)
+    # Under autograd (training) the gathered max itself runs: the same values.
+    assert torch.equal(maxpool(feats.clone().requires_grad_(True), neighbors), expected)
 
 
 def test_grouped_inlier_counts_equal_one_batched_pass(monkeypatch):

@@ -45,15 +45,20 @@ def scaling_sinkhorn(scores: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.T
     # Row vectors (B, 1, n): vector-matrix products on contiguous matrices run ~1.5x faster
     # than the column form (bmm with one column). Patches go in groups whose kernels stay in
     # the CPU cache for all iterations (256 demo patches: 90 -> 62 ms); groups are independent.
+    # Each group is sliced once, outside the iterations: under autograd every slice's backward
+    # fills a zero gradient of the whole tensor, so slicing per iteration made training steps
+    # spend most of their time in those fills.
     mu_row, nu_row = mu.unsqueeze(1), nu.unsqueeze(1)
     group = max(1, SINKHORN_GROUP_BYTES // (kernel[0].numel() * kernel.element_size()))
     scalings = []
     for start in range(0, len(kernel), group):
         part = slice(start, start + group)
+        part_kernel, part_kernel_t = kernel[part], kernel_t[part]
+        part_mu, part_nu = mu_row[part], nu_row[part]
         b = cols[part].to(nu.dtype).unsqueeze(1)
         for _ in range(num_iterations):
-            a = mu_row[part] / torch.matmul(b, kernel_t[part])
-            b = nu_row[part] / torch.matmul(a, kernel[part])
+            a = part_mu / torch.matmul(b, part_kernel_t)
+            b = part_nu / torch.matmul(a, part_kernel)
         scalings.append((a.squeeze(1), b.squeeze(1)))
     a, b = (torch.cat(parts) for parts in zip(*scalings))
     good = (torch.isfinite(a).all(dim=1) & torch.isfinite(b).all(dim=1)

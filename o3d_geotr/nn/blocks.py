@@ -96,8 +96,11 @@ def maxpool(feats: torch.Tensor, neighbor_indices: torch.Tensor) -> torch.Tensor
     """Max over each row's neighbours (pads count as zero features, as in the reference).
 
     A running maximum over the neighbour slots: the same values as max() over the gathered
-    (M, H, C) tensor, without materialising it.
+    (M, H, C) tensor, without materialising it. Under autograd the gathered max is used: its
+    backward is one scatter, where each running `torch.maximum` would build full-size masks.
     """
+    if torch.is_grad_enabled() and feats.requires_grad:
+        return gather_rows(feats, neighbor_indices).max(dim=1)[0]
     padded = pad_zero_row(feats)
     slots = neighbor_indices.T.contiguous()
     out = torch.index_select(padded, 0, slots[0])

@@ -106,6 +106,48 @@ class ProjectedSinusoidTable:
         return torch.addcmul(values, frac, deltas, out=out).reshape(*x.shape, -1)
 
 
+class _MaxOfLookups(torch.autograd.Function):
+    """Channel-wise max over the last axis of x of a table lookup, table(x).max(dim=-2): the
+    training path of the angle term. Its backward adds each output gradient into the one table
+    row its maximum came from; autograd through a chain of `torch.maximum` instead builds
+    full-size masks per neighbour, the largest single cost of a training step. Ties (equal
+    values from equal angles, e.g. j = i) send the gradient to one of the equal lookups, which
+    index the same row with the same fraction: the table gradient is the same."""
+
+    @staticmethod
+    def forward(ctx, values: torch.Tensor, deltas: torch.Tensor, x: torch.Tensor, step: float):
+        position = x / step
+        index = position.floor().clamp(0, len(values) - 1)
+        frac = position - index
+        index = index.long()
+        best = best_index = best_frac = None
+        for j in range(x.shape[-1]):
+            row, part = index[..., j].reshape(-1), frac[..., j].reshape(-1, 1)
+            value = torch.addcmul(values.index_select(0, row), part, deltas.index_select(0, row))
+            if best is None:
+                best = value
+                best_index = row.to(torch.int32).unsqueeze(1).expand_as(value).clone()
+                best_frac = part.expand_as(value).clone()
+            else:
+                better = value > best
+                best = torch.where(better, value, best)
+                best_index = torch.where(better, row.to(torch.int32).unsqueeze(1), best_index)
+                best_frac = torch.where(better, part, best_frac)
+        ctx.save_for_backward(best_index, best_frac)
+        ctx.table_shape = values.shape
+        return best.reshape(*x.shape[:-1], values.shape[1])
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor):
+        best_index, best_frac = ctx.saved_tensors
+        rows, dim = ctx.table_shape
+        grad = grad.reshape(-1, dim)
+        flat = (best_index.long() * dim + torch.arange(dim, device=grad.device)).reshape(-1)
+        grad_values = grad.new_zeros(rows * dim).index_add_(0, flat, grad.reshape(-1))
+        grad_deltas = grad.new_zeros(rows * dim).index_add_(0, flat, (grad * best_frac).reshape(-1))
+        return grad_values.view(rows, dim), grad_deltas.view(rows, dim), None, None
+
+
 class GeometricStructureEmbedding(nn.Module):
     """r_ij = proj_d(sin(rho_ij / sigma_d)) + max_x proj_a(sin(alpha^x_ij / sigma_a))."""
 
@@ -176,6 +218,9 @@ class GeometricStructureEmbedding(nn.Module):
 
         def make_rows(rows: slice) -> torch.Tensor:
             angles = triplet_angles(points, rows, knn) * self.factor_a        # (r, N, k)
+            if torch.is_grad_enabled() and self.reduction_a == "max":
+                reduced = _MaxOfLookups.apply(a_table.values, a_table.deltas, angles, a_table.step)
+                return torch.add(d_table(dist[rows] / self.sigma_d), reduced)
             acc, lookup, tmp = scratch(angles[..., 0].numel())
             combine = torch.maximum if self.reduction_a == "max" else torch.add
             # One neighbour at a time keeps blocks small; in no-grad mode the running

@@ -17,6 +17,9 @@ from ..registration.procrustes import apply_transform
 TARGET_OVERLAP = 0.1
 #: At most this many target pairs per training pair (paper N_g).
 NUM_TARGETS = 128
+#: Candidate patch pairs whose point distances are computed together: ~1 MB of distances
+#: (64-point patches), so the work stays in the CPU cache instead of ~40 MB tensors per step.
+OVERLAP_CHUNK_PAIRS = 64
 
 
 def _patch_radii(nodes: torch.Tensor, knn_points: torch.Tensor, knn_masks: torch.Tensor
@@ -44,16 +47,25 @@ def node_correspondences(ref: Patches, src: Patches, transform: torch.Tensor, ra
     meet = (ref_radii.unsqueeze(1) + src_radii.unsqueeze(0) + radius - centre_dists) > 0
     meet &= ref.node_masks.unsqueeze(1) & src.node_masks.unsqueeze(0)
     ref_sel, src_sel = torch.nonzero(meet, as_tuple=True)
+    overlaps = torch.cat([_patch_overlaps(ref_knn_points[ref_sel[part]], ref.knn_masks[ref_sel[part]],
+                                          src_knn_points[src_sel[part]], src.knn_masks[src_sel[part]],
+                                          radius)
+                          for part in torch.arange(len(ref_sel)).split(OVERLAP_CHUNK_PAIRS)]
+                         or [torch.zeros(0, device=ref_sel.device)])
+    keep = overlaps > 0
+    return torch.stack([ref_sel[keep], src_sel[keep]], dim=1), overlaps[keep]
 
-    ref_masks, src_masks = ref.knn_masks[ref_sel], src.knn_masks[src_sel]
+
+def _patch_overlaps(ref_points: torch.Tensor, ref_masks: torch.Tensor, src_points: torch.Tensor,
+                    src_masks: torch.Tensor, radius: float) -> torch.Tensor:
+    """Overlap of each candidate patch pair (P, K, 3) x (P, K, 3): the mean over both patches
+    of the fraction of points with a partner closer than `radius`."""
     point_masks = ref_masks.unsqueeze(2) & src_masks.unsqueeze(1)
-    dists = pairwise_sq_distances(ref_knn_points[ref_sel], src_knn_points[src_sel])
+    dists = pairwise_sq_distances(ref_points, src_points)
     close = dists.masked_fill(~point_masks, 1e12) < radius ** 2
     ref_overlap = torch.count_nonzero(close.sum(-1), dim=-1).float() / ref_masks.sum(-1).float()
     src_overlap = torch.count_nonzero(close.sum(-2), dim=-1).float() / src_masks.sum(-1).float()
-    overlaps = (ref_overlap + src_overlap) / 2
-    keep = overlaps > 0
-    return torch.stack([ref_sel[keep], src_sel[keep]], dim=1), overlaps[keep]
+    return (ref_overlap + src_overlap) / 2
 
 
 def sample_node_targets(corr_indices: torch.Tensor, corr_overlaps: torch.Tensor,

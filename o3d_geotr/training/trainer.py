@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from pipelines.io_formats import atomic_write_text
 
+from ..allocator import tune_malloc
 from ..checkpoint import check_state_dict
 from ..config import GeoTransformerConfig, config_from_dict
 from ..model import GeoTransformer
@@ -95,6 +96,8 @@ class Trainer:
         self.cfg, self.train, self.val, self.progress = cfg, train, val, progress
         self.run_dir = Path(run_dir)
         self.device = torch.device(device)
+        if self.device.type == "cpu":
+            tune_malloc()   # training allocates the same large tensors every step
         self.data_info = data_info or {}
         self.model_cfg = model_cfg
         self.model: GeoTransformer | None = None
