@@ -135,6 +135,26 @@ def test_scaling_sinkhorn_gradient_equals_log_domain(group_bytes, monkeypatch):
     assert float((fast_alpha - slow_alpha).abs()) < 1e-4 * float(slow_alpha.abs())
 
 
+def test_sinkhorn_iterations_backward_equals_autograd_of_the_loop():
+    """The hand-written reverse sweep (training) against autograd through the plain iteration
+    loop, float64, padded rows / columns included: equal to 1e-10 of the largest gradient."""
+    gen = torch.Generator().manual_seed(14)
+    kernel = torch.rand(5, 9, 7, generator=gen, dtype=torch.float64) + 0.05
+    mu = torch.rand(5, 1, 9, generator=gen, dtype=torch.float64)
+    nu = torch.rand(5, 1, 7, generator=gen, dtype=torch.float64)
+    mu[:, :, 6:], nu[:, :, 5:] = 0.0, 0.0                       # padding: a, b exactly 0 there
+    start = (nu > 0).double()
+    weights_a, weights_b = torch.randn(5, 1, 9, generator=gen), torch.randn(5, 1, 7, generator=gen)
+    grads = []
+    for iterate in (optimal_transport._ScalingIterations.apply, optimal_transport.scaling_iterations):
+        leaf = kernel.clone().requires_grad_(True)
+        a, b = iterate(leaf, mu, nu, start, 30)
+        ((a * weights_a).sum() + (b * weights_b).sum()).backward()
+        grads.append((a.detach(), b.detach(), leaf.grad))
+    for fast, plain in zip(*grads):
+        assert float((fast - plain).abs().max()) <= 1e-10 * float(plain.abs().max())
+
+
 def test_scaling_sinkhorn_falls_back_when_the_kernel_underflows():
     scores, rows, cols = random_ot_inputs(11, scale=400.0)   # exp range beyond float64
     padded = torch.nn.functional.pad(scores, (0, 1, 0, 1))

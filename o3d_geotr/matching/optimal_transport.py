@@ -31,6 +31,55 @@ def _safe_log(values: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
     return torch.where(keep, torch.log(torch.where(keep, values, torch.ones_like(values))), 0.0)
 
 
+def scaling_iterations(kernel: torch.Tensor, mu_row: torch.Tensor, nu_row: torch.Tensor,
+                       b: torch.Tensor, num_iterations: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """a = mu / (b K^T), b = nu / (a K), `num_iterations` times, on row vectors (B, 1, n):
+    vector-matrix products on contiguous matrices run ~1.5x faster than the column form."""
+    kernel_t = kernel.transpose(1, 2).contiguous()
+    for _ in range(num_iterations):
+        a = mu_row / torch.bmm(b, kernel_t)
+        b = nu_row / torch.bmm(a, kernel)
+    return a, b
+
+
+class _ScalingIterations(torch.autograd.Function):
+    """`scaling_iterations` with a hand-written backward for training: the reverse sweep of the
+    iterations, and the kernel gradient as two batched products over all iterations at once,
+    where autograd records and differentiates several small ops per iteration."""
+
+    @staticmethod
+    def forward(ctx, kernel, mu_row, nu_row, b, num_iterations):
+        kernel_t = kernel.transpose(1, 2).contiguous()
+        a_all, b_all, r_all, s_all = [], [b], [], []
+        for _ in range(num_iterations):
+            r = torch.bmm(b, kernel_t)
+            a = mu_row / r
+            s = torch.bmm(a, kernel)
+            b = nu_row / s
+            a_all.append(a), b_all.append(b), r_all.append(r), s_all.append(s)
+        ctx.save_for_backward(kernel, kernel_t, *(torch.cat(x, dim=1) for x in (a_all, b_all, r_all, s_all)))
+        return a, b
+
+    @staticmethod
+    def backward(ctx, grad_a, grad_b):
+        kernel, kernel_t, a_all, b_all, r_all, s_all = ctx.saved_tensors
+        steps = a_all.shape[1]
+        grad_a = torch.zeros_like(a_all[:, :1]) if grad_a is None else grad_a
+        grad_b = torch.zeros_like(b_all[:, :1]) if grad_b is None else grad_b
+        grad_s, grad_r = [], []
+        for t in reversed(range(steps)):
+            # b_t = nu / s_t, s_t = a_t K;  a_t = mu / r_t, r_t = b_{t-1} K^T
+            g_s = -grad_b * b_all[:, t + 1:t + 2] / s_all[:, t:t + 1]
+            g_a = torch.baddbmm(grad_a, g_s, kernel_t) if t == steps - 1 else torch.bmm(g_s, kernel_t)
+            g_r = -g_a * a_all[:, t:t + 1] / r_all[:, t:t + 1]
+            grad_b = torch.bmm(g_r, kernel)
+            grad_s.append(g_s), grad_r.append(g_r)
+        grad_s, grad_r = torch.cat(grad_s[::-1], dim=1), torch.cat(grad_r[::-1], dim=1)
+        # dK_ij = sum_t a_t,i g_s,t,j + g_r,t,i b_{t-1},j
+        grad_kernel = torch.bmm(a_all.transpose(1, 2), grad_s) + torch.bmm(grad_r.transpose(1, 2), b_all[:, :-1])
+        return grad_kernel, None, None, None, None
+
+
 def scaling_sinkhorn(scores: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor,
                      num_iterations: int) -> torch.Tensor:
     z = scores.double()
@@ -39,26 +88,20 @@ def scaling_sinkhorn(scores: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.T
     # Masked entries (whole padding rows / columns) hold 1, not 0: their a or b is exactly 0,
     # so they add nothing, and no 0 / 0 needs guarding inside the loop.
     kernel = torch.where(valid, torch.exp(z - shift), torch.ones_like(z))
-    kernel_t = kernel.transpose(1, 2).contiguous()
     mu, nu = torch.exp(log_mu.double()), torch.exp(log_nu.double())
     rows, cols = mu > 0, nu > 0
-    # Row vectors (B, 1, n): vector-matrix products on contiguous matrices run ~1.5x faster
-    # than the column form (bmm with one column). Patches go in groups whose kernels stay in
-    # the CPU cache for all iterations (256 demo patches: 90 -> 62 ms); groups are independent.
-    # Each group is sliced once, outside the iterations: under autograd every slice's backward
-    # fills a zero gradient of the whole tensor, so slicing per iteration made training steps
-    # spend most of their time in those fills.
+    # Patches go in groups whose kernels stay in the CPU cache for all iterations (256 demo
+    # patches: 90 -> 62 ms); groups are independent. Under autograd, the iterations' own
+    # backward (`_ScalingIterations`) replaces autograd's per-op graph.
+    iterate = _ScalingIterations.apply if torch.is_grad_enabled() and kernel.requires_grad \
+        else scaling_iterations
     mu_row, nu_row = mu.unsqueeze(1), nu.unsqueeze(1)
     group = max(1, SINKHORN_GROUP_BYTES // (kernel[0].numel() * kernel.element_size()))
     scalings = []
     for start in range(0, len(kernel), group):
         part = slice(start, start + group)
-        part_kernel, part_kernel_t = kernel[part], kernel_t[part]
-        part_mu, part_nu = mu_row[part], nu_row[part]
-        b = cols[part].to(nu.dtype).unsqueeze(1)
-        for _ in range(num_iterations):
-            a = part_mu / torch.matmul(b, part_kernel_t)
-            b = part_nu / torch.matmul(a, part_kernel)
+        a, b = iterate(kernel[part], mu_row[part], nu_row[part],
+                       cols[part].to(nu.dtype).unsqueeze(1), num_iterations)
         scalings.append((a.squeeze(1), b.squeeze(1)))
     a, b = (torch.cat(parts) for parts in zip(*scalings))
     good = (torch.isfinite(a).all(dim=1) & torch.isfinite(b).all(dim=1)
