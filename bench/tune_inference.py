@@ -25,16 +25,16 @@ sys.path.insert(0, str(ROOT))
 GRID = [{}] + [{"num_correspondences": n, "lgr": {"acceptance_radius": 0.2}} for n in (256, 512, 1024)]
 
 
-def recall_of_setting(weights: dict, setting: dict, scenes: list[Path], folder: Path) -> tuple[int, float, float]:
-    """(recall pairs, registration recall, seconds per pair) over `scenes` with `setting`."""
-    from o3d_geotr.training.export import with_inference_settings
+def recall(backend: str, config: dict, scenes: list[Path]) -> tuple[int, float, float]:
+    """(recall pairs, registration recall, seconds per pair) of `backend` over `scenes`."""
     from pipelines.evaluation.pairs import evaluate_scene, summarize
-    path = folder / "weights.pth"
-    torch.save(with_inference_settings(weights, setting) if setting else weights, path)
-    config = {"voxel_size": 0.05, "seed": 0, "geotransformer_weights": str(path)}
-    results = [r for scene in scenes for r in evaluate_scene(scene, ["geotransformer"], config)]
-    summary = summarize(results)
+    summary = summarize([r for scene in scenes for r in evaluate_scene(scene, [backend], config)])
     return summary["recall_pairs"], summary["registration_recall"], summary["seconds_per_pair"]
+
+
+def report(label: str, figures: tuple[int, float, float]) -> None:
+    pairs, registration_recall, seconds = figures
+    print(f"{label:60s} recall pairs {pairs:4d}  RR {registration_recall:.3f}  {seconds:.2f} s/pair", flush=True)
 
 
 def main() -> None:
@@ -43,21 +43,27 @@ def main() -> None:
     parser.add_argument("scenes", type=Path, nargs="+", help="validation scene folders (3DMatch layout)")
     parser.add_argument("--setting", action="append", default=None,
                         help='inference settings as JSON, e.g. \'{"num_correspondences": 1024}\' (repeatable)')
+    parser.add_argument("--baseline", action="store_true",
+                        help="also Open3D FPFH + RANSAC (tutorial settings, 5 cm) on the same pairs")
     args = parser.parse_args()
     import open3d as o3d
     from o3d_geotr.checkpoint import read_checkpoint
-    from o3d_geotr.training.export import inference_weights
+    from o3d_geotr.training.export import inference_weights, with_inference_settings
     from o3d_geotr.training.state import CHECKPOINT
     source = args.run / CHECKPOINT if args.run.is_dir() else args.run
     checkpoint = read_checkpoint(source)
     weights = checkpoint if "provenance" in checkpoint else inference_weights(checkpoint)
     settings = [json.loads(s) for s in args.setting] if args.setting else GRID
+    config = {"voxel_size": 0.05, "seed": 0, "ransac_max_iteration": 100000, "ransac_confidence": 0.999}
     with tempfile.TemporaryDirectory() as folder, \
             o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        for setting in settings:
-            pairs, recall, seconds = recall_of_setting(weights, setting, args.scenes, Path(folder))
-            print(f"{json.dumps(setting):60s} recall pairs {pairs:4d}  RR {recall:.3f}  {seconds:.2f} s/pair",
-                  flush=True)
+        if args.baseline:
+            report("FPFH + RANSAC 5 cm", recall("fpfh-ransac", config, args.scenes))
+        for number, setting in enumerate(settings):
+            path = Path(folder) / f"weights-{number}.pth"   # the back-end caches models by path
+            torch.save(with_inference_settings(weights, setting) if setting else weights, path)
+            report(json.dumps(setting), recall("geotransformer", {**config, "geotransformer_weights": str(path)},
+                                               args.scenes))
 
 
 if __name__ == "__main__":
