@@ -23,6 +23,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 SHARED = ROOT.parent / "shared"
 BACKENDS = ("geotransformer", "fpfh-ransac")
+#: Registration settings of both back-ends: 5 cm voxels, RANSAC with the Open3D tutorial's settings.
+PAIR_CONFIG = {"voxel_size": 0.05, "seed": 0, "ransac_max_iteration": 100000, "ransac_confidence": 0.999}
 
 
 def held_out_scenes(folder: Path, scenes: int, seed: int, frames: int) -> Path:
@@ -71,8 +73,7 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=9000, help="held-out seed (training uses others)")
     parser.add_argument("--data", type=Path, default=Path.home() / ".cache" / "o3d_geotr" / "heldout-1000")
     args = parser.parse_args()
-    config = {"voxel_size": 0.05, "seed": 0, "ransac_max_iteration": 100000,
-              "ransac_confidence": 0.999, "geotransformer_weights": args.weights or ""}
+    config = {**PAIR_CONFIG, "geotransformer_weights": args.weights or ""}
     folder = held_out_scenes(args.data, args.scenes, args.seed, args.frames)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         for band in ("3DMatch", "3DLoMatch"):

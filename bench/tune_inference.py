@@ -47,22 +47,19 @@ def main() -> None:
                         help="also Open3D FPFH + RANSAC (tutorial settings, 5 cm) on the same pairs")
     args = parser.parse_args()
     import open3d as o3d
-    from o3d_geotr.checkpoint import read_checkpoint
-    from o3d_geotr.training.export import inference_weights, with_inference_settings
-    from o3d_geotr.training.state import CHECKPOINT
-    source = args.run / CHECKPOINT if args.run.is_dir() else args.run
-    checkpoint = read_checkpoint(source)
+    from accuracy import PAIR_CONFIG
+    from o3d_geotr.training.export import inference_weights, read_run_checkpoint, with_inference_settings
+    checkpoint = read_run_checkpoint(args.run)
     weights = checkpoint if "provenance" in checkpoint else inference_weights(checkpoint)
     settings = [json.loads(s) for s in args.setting] if args.setting else GRID
-    config = {"voxel_size": 0.05, "seed": 0, "ransac_max_iteration": 100000, "ransac_confidence": 0.999}
     with tempfile.TemporaryDirectory() as folder, \
             o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         if args.baseline:
-            report("FPFH + RANSAC 5 cm", recall("fpfh-ransac", config, args.scenes))
+            report("FPFH + RANSAC 5 cm", recall("fpfh-ransac", PAIR_CONFIG, args.scenes))
         for number, setting in enumerate(settings):
             path = Path(folder) / f"weights-{number}.pth"   # the back-end caches models by path
             torch.save(with_inference_settings(weights, setting) if setting else weights, path)
-            report(json.dumps(setting), recall("geotransformer", {**config, "geotransformer_weights": str(path)},
+            report(json.dumps(setting), recall("geotransformer", {**PAIR_CONFIG, "geotransformer_weights": str(path)},
                                                args.scenes))
 
 

@@ -32,13 +32,20 @@ def _safe_log(values: torch.Tensor, keep: torch.Tensor) -> torch.Tensor:
 
 
 def scaling_iterations(kernel: torch.Tensor, mu_row: torch.Tensor, nu_row: torch.Tensor,
-                       b: torch.Tensor, num_iterations: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """a = mu / (b K^T), b = nu / (a K), `num_iterations` times, on row vectors (B, 1, n):
-    vector-matrix products on contiguous matrices run ~1.5x faster than the column form."""
+                       b: torch.Tensor, num_iterations: int, history: dict | None = None
+                       ) -> tuple[torch.Tensor, torch.Tensor]:
+    """a = mu / (r = b K^T), b = nu / (s = a K), `num_iterations` times, on row vectors
+    (B, 1, n): vector-matrix products on contiguous matrices run ~1.5x faster than the column
+    form. `history` ({"a": [], "b": [b0], "r": [], "s": []}) collects every iterate."""
     kernel_t = kernel.transpose(1, 2).contiguous()
     for _ in range(num_iterations):
-        a = mu_row / torch.bmm(b, kernel_t)
-        b = nu_row / torch.bmm(a, kernel)
+        r = torch.bmm(b, kernel_t)
+        a = mu_row / r
+        s = torch.bmm(a, kernel)
+        b = nu_row / s
+        if history is not None:
+            for name, value in (("a", a), ("b", b), ("r", r), ("s", s)):
+                history[name].append(value)
     return a, b
 
 
@@ -49,15 +56,10 @@ class _ScalingIterations(torch.autograd.Function):
 
     @staticmethod
     def forward(ctx, kernel, mu_row, nu_row, b, num_iterations):
-        kernel_t = kernel.transpose(1, 2).contiguous()
-        a_all, b_all, r_all, s_all = [], [b], [], []
-        for _ in range(num_iterations):
-            r = torch.bmm(b, kernel_t)
-            a = mu_row / r
-            s = torch.bmm(a, kernel)
-            b = nu_row / s
-            a_all.append(a), b_all.append(b), r_all.append(r), s_all.append(s)
-        ctx.save_for_backward(kernel, kernel_t, *(torch.cat(x, dim=1) for x in (a_all, b_all, r_all, s_all)))
+        history = {"a": [], "b": [b], "r": [], "s": []}
+        a, b = scaling_iterations(kernel, mu_row, nu_row, b, num_iterations, history)
+        ctx.save_for_backward(kernel, kernel.transpose(1, 2).contiguous(),
+                              *(torch.cat(history[name], dim=1) for name in "abrs"))
         return a, b
 
     @staticmethod

@@ -90,6 +90,12 @@ class ProjectedSinusoidTable:
         self.deltas = (values[1:] - values[:-1]).to(proj.weight.dtype).contiguous()
         self.x_max = (count - 2) * step
 
+    def locate(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(table row, fraction of the step towards the next row) of every entry of x."""
+        position = x / self.step
+        index = position.floor().clamp(0, len(self.values) - 1)
+        return index.long(), position - index
+
     def __call__(self, x: torch.Tensor, out: torch.Tensor | None = None,
                  scratch: torch.Tensor | None = None) -> torch.Tensor:
         """f at every entry of x: shape x.shape + (d,).
@@ -97,10 +103,8 @@ class ProjectedSinusoidTable:
         `out` and `scratch` ((x.numel(), d) buffers, no-grad only) are written instead of
         allocating: reusing cache-resident buffers is what makes the lookups fast.
         """
-        position = (x / self.step).reshape(-1)
-        index = position.floor().clamp(0, len(self.values) - 1)
-        frac = (position - index).unsqueeze(1)
-        index = index.long()
+        index, frac = self.locate(x.reshape(-1))
+        frac = frac.unsqueeze(1)
         values = torch.index_select(self.values, 0, index, out=out)
         deltas = torch.index_select(self.deltas, 0, index, out=scratch)
         return torch.addcmul(values, frac, deltas, out=out).reshape(*x.shape, -1)
@@ -115,13 +119,10 @@ class _MaxOfLookups(torch.autograd.Function):
     index the same row with the same fraction: the table gradient is the same."""
 
     @staticmethod
-    def forward(ctx, values: torch.Tensor, deltas: torch.Tensor, x: torch.Tensor, step: float):
-        position = x / step
-        index = position.floor().clamp(0, len(values) - 1)
-        frac = position - index
-        index = index.long()
+    def forward(ctx, values: torch.Tensor, deltas: torch.Tensor, index: torch.Tensor, frac: torch.Tensor):
+        """values, deltas: the (T, d) table; index, frac (..., k): `ProjectedSinusoidTable.locate`."""
         best = best_index = best_frac = None
-        for j in range(x.shape[-1]):
+        for j in range(index.shape[-1]):
             row, part = index[..., j].reshape(-1), frac[..., j].reshape(-1, 1)
             value = torch.addcmul(values.index_select(0, row), part, deltas.index_select(0, row))
             if best is None:
@@ -135,7 +136,7 @@ class _MaxOfLookups(torch.autograd.Function):
                 best_frac = torch.where(better, part, best_frac)
         ctx.save_for_backward(best_index, best_frac)
         ctx.table_shape = values.shape
-        return best.reshape(*x.shape[:-1], values.shape[1])
+        return best.reshape(*index.shape[:-1], values.shape[1])
 
     @staticmethod
     def backward(ctx, grad: torch.Tensor):
@@ -218,19 +219,19 @@ class GeometricStructureEmbedding(nn.Module):
 
         def make_rows(rows: slice) -> torch.Tensor:
             angles = triplet_angles(points, rows, knn) * self.factor_a        # (r, N, k)
-            if torch.is_grad_enabled() and self.reduction_a == "max":
-                reduced = _MaxOfLookups.apply(a_table.values, a_table.deltas, angles, a_table.step)
-                return torch.add(d_table(dist[rows] / self.sigma_d), reduced)
             acc, lookup, tmp = scratch(angles[..., 0].numel())
-            combine = torch.maximum if self.reduction_a == "max" else torch.add
-            # One neighbour at a time keeps blocks small; in no-grad mode the running
-            # reduction stays in the accumulator buffer (out= aliasing its input).
-            neighbours = angles.unbind(dim=-1)
-            reduced = a_table(neighbours[0], acc, tmp)
-            for x in neighbours[1:]:
-                reduced = combine(reduced, a_table(x, lookup, tmp), out=None if acc is None else reduced)
-            if self.reduction_a == "mean":
-                reduced = reduced / angles.shape[-1]
+            if torch.is_grad_enabled() and self.reduction_a == "max":
+                reduced = _MaxOfLookups.apply(a_table.values, a_table.deltas, *a_table.locate(angles))
+            else:
+                combine = torch.maximum if self.reduction_a == "max" else torch.add
+                # One neighbour at a time keeps blocks small; in no-grad mode the running
+                # reduction stays in the accumulator buffer (out= aliasing its input).
+                neighbours = angles.unbind(dim=-1)
+                reduced = a_table(neighbours[0], acc, tmp)
+                for x in neighbours[1:]:
+                    reduced = combine(reduced, a_table(x, lookup, tmp), out=None if acc is None else reduced)
+                if self.reduction_a == "mean":
+                    reduced = reduced / angles.shape[-1]
             # The distance term goes to a cached buffer too: the fresh (uncached) block is
             # written once, by the final sum.
             return torch.add(d_table(dist[rows] / self.sigma_d, lookup, tmp), reduced)

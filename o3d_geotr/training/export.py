@@ -47,14 +47,17 @@ def with_inference_settings(weights: dict, settings: dict) -> dict:
             "provenance": {**weights["provenance"], "inference_settings": settings}}
 
 
+def read_run_checkpoint(run: str | os.PathLike) -> dict:
+    """The checkpoint of `run`: a run folder (its checkpoint.pth) or a checkpoint file."""
+    source = Path(run)
+    return read_checkpoint(source / CHECKPOINT if source.is_dir() else source)
+
+
 def export_weights(run: str | os.PathLike, out: str | os.PathLike,
                    inference: dict | None = None) -> Path:
     """Write the inference weights of `run` (a run folder or its checkpoint file) to `out`,
     with `inference` settings (see `with_inference_settings`) if given."""
-    source = Path(run)
-    if source.is_dir():
-        source = source / CHECKPOINT
-    weights = inference_weights(read_checkpoint(source))
+    weights = inference_weights(read_run_checkpoint(run))
     if inference:
         weights = with_inference_settings(weights, inference)
     out = Path(out)
