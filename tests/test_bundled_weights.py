@@ -1,0 +1,35 @@
+"""The weights shipped inside the package: the default of `load_model()` and of
+`registration_geotransformer(model=None)`, small enough to ship, and they register the real
+3DMatch demo pair."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import o3d_geotr
+from o3d_geotr import api
+from pipelines.evaluation.pairs import transformation_rmse
+from pipelines.io_formats import read_gt_info
+
+from conftest import require_shared
+
+MAX_SHIPPED_BYTES = 25 * 10 ** 6
+
+
+def test_bundled_weights_ship_inside_the_package_and_load_by_default():
+    assert api.DEFAULT_WEIGHTS.is_file()
+    assert api.DEFAULT_WEIGHTS.stat().st_size <= MAX_SHIPPED_BYTES
+    model = o3d_geotr.load_model()
+    assert model.cfg.voxel_size == pytest.approx(0.05)
+    assert model.cfg.lite
+
+
+def test_bundled_model_registers_the_real_demo_pair_deterministically():
+    folder = require_shared("data", "demo_pair")
+    src, ref, gt = (np.load(folder / f) for f in ("src.npy", "ref.npy", "gt.npy"))
+    info = read_gt_info(require_shared("data", "3dmatch_benchmark", "3DMatch", "7-scenes-redkitchen",
+                                       "gt.info")).matrices[(0, 6)]
+    first = np.asarray(o3d_geotr.registration_geotransformer(src, ref).transformation)
+    again = np.asarray(o3d_geotr.registration_geotransformer(src, ref).transformation)
+    np.testing.assert_array_equal(first, again)
+    assert transformation_rmse(first, gt, info) < 0.2
