@@ -63,3 +63,16 @@ def golden_model(golden_state_dict):
 def demo_pair():
     folder = require_shared("data", "demo_pair")
     return (np.load(folder / "src.npy"), np.load(folder / "ref.npy"), np.load(folder / "gt.npy"))
+
+
+@pytest.fixture
+def without_bundled_weights(monkeypatch, tmp_path):
+    """An install without the bundled weights: the default path points nowhere, and no model
+    loaded earlier in the session (api's default, the back-ends' cache) stands in for them."""
+    from o3d_geotr import api
+    from pipelines.reconstruction.backends import geotransformer_model
+    monkeypatch.setattr(api, "DEFAULT_WEIGHTS", tmp_path / "absent.pth")
+    monkeypatch.setattr(api, "_DEFAULT", None)
+    geotransformer_model.cache_clear()
+    yield
+    geotransformer_model.cache_clear()

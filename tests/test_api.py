@@ -138,10 +138,7 @@ def test_information_matrix_follows_open3d(result, moved_pair):
     np.testing.assert_allclose(info, np.asarray(expected))
 
 
-def test_default_model_without_bundled_weights_says_what_to_pass(moved_pair, monkeypatch, tmp_path):
-    from o3d_geotr import api
-    monkeypatch.setattr(api, "DEFAULT_WEIGHTS", tmp_path / "absent.pth")
-    monkeypatch.setattr(api, "_DEFAULT", None)
+def test_default_model_without_bundled_weights_says_what_to_pass(moved_pair, without_bundled_weights):
     with pytest.raises(ValueError, match="pass weights=PATH"):
         o3d_geotr.registration_geotransformer(*moved_pair[:2])
 

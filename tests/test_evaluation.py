@@ -192,13 +192,6 @@ def test_split_layout_finds_gt_and_clouds(tmp_path):
         fragment_path(benchmark, 4, tmp_path)
 
 
-def test_pairs_geotransformer_without_weights_fails_before_registering(toy_dataset, monkeypatch, tmp_path):
-    from o3d_geotr import api
-    from pipelines.reconstruction.backends import geotransformer_model
-    monkeypatch.setattr(api, "DEFAULT_WEIGHTS", tmp_path / "absent.pth")   # an install without them
-    geotransformer_model.cache_clear()
-    try:
-        with pytest.raises(ValueError, match="weights"):
-            evaluate_pairs(toy_dataset, ["fpfh-ransac", "geotransformer"], load_config())
-    finally:
-        geotransformer_model.cache_clear()
+def test_pairs_geotransformer_without_weights_fails_before_registering(toy_dataset, without_bundled_weights):
+    with pytest.raises(ValueError, match="weights"):
+        evaluate_pairs(toy_dataset, ["fpfh-ransac", "geotransformer"], load_config())
