@@ -1,6 +1,7 @@
 """Registration recall of GeoTransformer vs Open3D FPFH + RANSAC on held-out synthetic pairs.
 
     python bench/accuracy.py [--weights CHECKPOINT] [--scenes 7] [--frames 1000] [--seed 9000] [--data DIR]
+                             [--backends geotransformer,fpfh-ransac]
 
 Generates (or reuses) held-out synthetic scenes with a seed the training data never uses
 (1000-frame sequences: revisits give many non-consecutive pairs, 50-frame fragments as in training),
@@ -9,6 +10,8 @@ then runs the 3DMatch pair protocol (`pipelines.evaluation.pairs`) on the 3DMatc
 GeoTransformer (the bundled model, or --weights) and FPFH + RANSAC with the tutorial settings at
 5 cm. Prints the registration recall (RMSE < 0.2 m over non-consecutive pairs) of each, the
 pair counts per band, and whether the real 3DMatch demo pair in ../shared registers.
+`--backends geotransformer` skips the baseline (half the time) while iterating on a model; the
+acceptance figures come from a run with both.
 """
 from __future__ import annotations
 
@@ -23,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 SHARED = ROOT.parent / "shared"
 BACKENDS = ("geotransformer", "fpfh-ransac")
+LABELS = {"geotransformer": "GeoTransformer", "fpfh-ransac": "FPFH+RANSAC 5 cm"}
 #: Registration settings of both back-ends: 5 cm voxels, RANSAC with the Open3D tutorial's settings.
 PAIR_CONFIG = {"voxel_size": 0.05, "seed": 0, "ransac_max_iteration": 100000, "ransac_confidence": 0.999}
 
@@ -34,13 +38,14 @@ def held_out_scenes(folder: Path, scenes: int, seed: int, frames: int) -> Path:
     return folder
 
 
-def band_recall(folder: Path, band: str, config: dict) -> dict[str, tuple[int, float, float]]:
+def band_recall(folder: Path, band: str, config: dict,
+                backends: tuple[str, ...] = BACKENDS) -> dict[str, tuple[int, float, float]]:
     """(recall pairs, registration recall, seconds per pair) of each back-end over all scenes
     of a band."""
     from pipelines.evaluation.pairs import evaluate_pairs
-    table = evaluate_pairs(folder / band, BACKENDS, config, fragments_root=folder)["table"]
+    table = evaluate_pairs(folder / band, backends, config, fragments_root=folder)["table"]
     result = {}
-    for backend in BACKENDS:
+    for backend in backends:
         rows = [row for scene, row in table[backend].items() if scene != "mean" and row["recall_pairs"]]
         total = sum(int(row["recall_pairs"]) for row in rows)
         registered = sum(row["registration_recall"] * row["recall_pairs"] for row in rows)
@@ -72,16 +77,24 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=1000, help="RGB-D frames per held-out scene")
     parser.add_argument("--seed", type=int, default=9000, help="held-out seed (training uses others)")
     parser.add_argument("--data", type=Path, default=Path.home() / ".cache" / "o3d_geotr" / "heldout-1000")
+    parser.add_argument("--backends", default=",".join(BACKENDS),
+                        help="comma-separated back-ends to run (default: both)")
     args = parser.parse_args()
+    backends = tuple(name.strip() for name in args.backends.split(",") if name.strip())
+    unknown = sorted(set(backends) - set(BACKENDS))
+    if unknown or not backends:
+        parser.error(f"--backends takes a comma-separated subset of {', '.join(BACKENDS)}, "
+                     f"got {args.backends!r}")
     config = {**PAIR_CONFIG, "geotransformer_weights": args.weights or ""}
     folder = held_out_scenes(args.data, args.scenes, args.seed, args.frames)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         for band in ("3DMatch", "3DLoMatch"):
-            recall = band_recall(folder, band, config)
-            (pairs, ours, our_s), (_, fpfh, fpfh_s) = recall["geotransformer"], recall["fpfh-ransac"]
-            print(f"{band:10s} recall pairs {pairs:4d}  RR GeoTransformer {ours:.3f} ({our_s:.2f} s/pair)"
-                  f"  RR FPFH+RANSAC 5 cm {fpfh:.3f} ({fpfh_s:.2f} s/pair)")
-    rmse = demo_pair_rmse(args.weights)
+            recall = band_recall(folder, band, config, backends)
+            pairs = next(iter(recall.values()))[0]
+            figures = "  ".join(f"RR {LABELS[name]} {rr:.3f} ({seconds:.2f} s/pair)"
+                                for name, (_, rr, seconds) in recall.items())
+            print(f"{band:10s} recall pairs {pairs:4d}  {figures}")
+    rmse = demo_pair_rmse(args.weights) if "geotransformer" in backends else None
     if rmse is not None:
         print(f"real 3DMatch demo pair: RMSE {rmse:.3f} m, registered: {rmse < 0.2}")
 

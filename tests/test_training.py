@@ -6,6 +6,8 @@ clouds cut to a few thousand points, so that each step takes about a second.
 """
 from __future__ import annotations
 
+import dataclasses
+
 import json
 import math
 import os
@@ -179,6 +181,36 @@ def test_augmentation_keeps_the_transform_exact():
         turn = mild[2][:3, :3] @ transform[:3, :3].T if not np.allclose(mild[1], src) else \
             transform[:3, :3].T @ mild[2][:3, :3]
         assert np.degrees(np.arccos(np.clip((np.trace(turn) - 1) / 2, -1, 1))) <= 20.0 + 1e-6
+
+
+def test_crop_and_scale_augmentation():
+    """Scale jitter keeps the transform exact (a similarity folded into the translation);
+    crops keep at least `crop_keep` of a cloud and only points it had."""
+    rng = np.random.default_rng(0)
+    src = rng.random((2000, 3))
+    transform = np.eye(4)
+    transform[:3, 3] = [0.3, -1.0, 2.0]
+    ref = src + transform[:3, 3]
+    plain = AugmentConfig(rotation=False, noise=0.0, point_limit=None)
+    for seed in range(4):
+        aug_ref, aug_src, aug_t = augment_pair(ref, src, transform, dataclasses.replace(plain, scale=0.1),
+                                               np.random.default_rng(seed))
+        np.testing.assert_allclose(aug_src @ aug_t[:3, :3].T + aug_t[:3, 3], aug_ref, atol=1e-9)
+        factor = aug_src[0, 0] / src[0, 0]
+        assert 0.9 <= factor <= 1.1 and not np.isclose(factor, 1.0)
+        cropped = augment_pair(ref, src, transform, dataclasses.replace(plain, crop=1.0, crop_keep=0.6),
+                               np.random.default_rng(seed))
+        for original, kept in zip((ref, src), cropped[:2]):
+            assert 0.6 * len(original) - 1 <= len(kept) < len(original)
+            assert len(np.unique(np.vstack([original, kept]), axis=0)) == len(original)
+    # drawn after the reference's augmentation: the rotation and noise stay as without them
+    default = augment_pair(ref, src, transform, AugmentConfig(), np.random.default_rng(5))
+    scaled = augment_pair(ref, src, transform, AugmentConfig(scale=0.1), np.random.default_rng(5))
+    factor = scaled[1][0, 0] / default[1][0, 0]
+    np.testing.assert_allclose(scaled[1], default[1] * factor, atol=1e-12)
+    np.testing.assert_allclose(scaled[2][:3, :3], default[2][:3, :3], atol=1e-12)
+    with pytest.raises(ValueError, match="crop_keep"):
+        AugmentConfig(crop_keep=0.0)
 
 
 # -- data -------------------------------------------------------------------------------

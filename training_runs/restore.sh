@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Rebuild what a training run needs on a fresh machine and put its saved state where
 # `o3d-geotr train --resume` expects it:
-#   1. the synthetic training data (deterministic: seeds 0 and 1, 6 scenes x 1000 frames each,
-#      ~4.5 min per scene per core; resumable, skipped when already there),
-#   2. RUNS/synth_combined: one folder of links to those scenes (the runs' --data),
+#   1. the synthetic training data of the run's seeds (training_runs/RUN/seeds; deterministic,
+#      6 scenes x 1000 frames per seed, ~4.5 min per scene per core; resumable, skipped when
+#      already there),
+#   2. the run's --data folder (named in its config.json): links to those scenes,
 #   3. RUNS/RUN: config.json, history.json, checkpoint.pth from training_runs/RUN.
 # Usage: bash training_runs/restore.sh RUN [RUNS]   (RUNS defaults to /work/runs, the absolute
 # data path recorded in the runs' config.json; resume refuses a different one).
@@ -13,16 +14,18 @@ repo="$(cd "$here/.." && pwd)"
 run="${1:?usage: restore.sh RUN [RUNS], RUN one of: $(cd "$here" && ls -d */ | tr -d / | tr '\n' ' ')}"
 runs="${2:-/work/runs}"
 [ -d "$here/$run" ] || { echo "no training run $here/$run" >&2; exit 2; }
-mkdir -p "$runs/synth_combined"
+read -r -a seeds < "$here/$run/seeds"
+data="$runs/$(python3 -c 'import json, sys, os; print(os.path.basename(json.load(open(sys.argv[1]))["data"]["data"]))' "$here/$run/config.json")"
 pids=()
-for seed in 0 1; do
+for seed in "${seeds[@]}"; do
   (cd "$repo" && python3 cli.py synth "$runs/synth_s$seed" --scenes 6 --seed "$seed" --frames 1000 --resume) &
   pids+=($!)
 done
 for pid in "${pids[@]}"; do wait "$pid"; done
-for seed in 0 1; do
+mkdir -p "$data"
+for seed in "${seeds[@]}"; do
   for scene in "$runs/synth_s$seed"/synth-*; do
-    ln -sfn "$scene" "$runs/synth_combined/s$seed-$(basename "$scene")"
+    ln -sfn "$scene" "$data/s$seed-$(basename "$scene")"
   done
 done
 mkdir -p "$runs/$run"

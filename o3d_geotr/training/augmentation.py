@@ -1,5 +1,7 @@
 """Training augmentation of the reference (PREDATOR's): a random rotation of one of the two
-clouds, folded into the gt transform, uniform noise, and a random point limit."""
+clouds, folded into the gt transform, uniform noise, and a random point limit; optionally,
+for real scans, partial-view crops and a global scale jitter (both off by default, as in
+the reference)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -16,6 +18,14 @@ class AugmentConfig:
     #   sensor-frame data whose fragments are roughly upright)
     noise: float = 0.005             # per-coordinate uniform noise in [-noise/2, noise/2], metres
     point_limit: int | None = 30000  # random subset of at most this many points per cloud
+    crop: float = 0.0                # chance per cloud of a partial-view crop (0: never)
+    crop_keep: float = 0.7           # a crop cuts a slab off one side, keeping >= this fraction
+    scale: float = 0.0               # both clouds scaled by a factor uniform in [1 - x, 1 + x]
+
+    def __post_init__(self) -> None:
+        if not (0.0 <= self.crop <= 1.0 and 0.0 < self.crop_keep <= 1.0 and 0.0 <= self.scale < 1.0):
+            raise ValueError("augment: crop must be in [0, 1], crop_keep in (0, 1], scale in [0, 1); "
+                             f"got crop={self.crop}, crop_keep={self.crop_keep}, scale={self.scale}")
 
 
 def limit_points(points: np.ndarray, limit: int | None, rng: np.random.Generator) -> np.ndarray:
@@ -35,6 +45,15 @@ def random_rotation(rng: np.random.Generator, max_degrees: float | None = None) 
     return Rotation.from_rotvec(axis * np.radians(max_degrees) * rng.random()).as_matrix()
 
 
+def crop_view(points: np.ndarray, keep: float, rng: np.random.Generator) -> np.ndarray:
+    """The points on one side of a plane with a random normal, placed so that a random
+    fraction in [keep, 1] of them stays: a partial view of the same surface."""
+    direction = rng.normal(size=3)
+    heights = points @ (direction / np.linalg.norm(direction))
+    cut = np.quantile(heights, rng.uniform(0.0, 1.0 - keep))
+    return points[heights >= cut]
+
+
 def augment_pair(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, cfg: AugmentConfig,
                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(ref, src, transform src -> ref) after augmentation; the transform stays exact."""
@@ -50,6 +69,13 @@ def augment_pair(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, cfg: A
     if cfg.noise > 0:
         ref = ref + (rng.random(ref.shape) - 0.5) * cfg.noise
         src = src + (rng.random(src.shape) - 0.5) * cfg.noise
+    # The options below draw only when on, so runs without them keep the reference's stream.
+    if cfg.crop > 0:
+        ref = crop_view(ref, cfg.crop_keep, rng) if rng.random() < cfg.crop else ref
+        src = crop_view(src, cfg.crop_keep, rng) if rng.random() < cfg.crop else src
+    if cfg.scale > 0:
+        factor = rng.uniform(1.0 - cfg.scale, 1.0 + cfg.scale)
+        ref, src, translation = ref * factor, src * factor, translation * factor
     out = np.eye(4)
     out[:3, :3], out[:3, 3] = rotation, translation
     return ref, src, out
