@@ -26,19 +26,18 @@ from o3d_geotr.api import load_model  # noqa: E402
 from o3d_geotr.training.augmentation import AugmentConfig  # noqa: E402
 from o3d_geotr.training.datasets import PairDataset, open_pairs, select_overlap  # noqa: E402
 from o3d_geotr.training.losses import point_matching_labels  # noqa: E402
-from o3d_geotr.training.targets import node_correspondences, sample_node_targets  # noqa: E402
+from o3d_geotr.training.objective import sampled_targets  # noqa: E402
 
 
 def matched_fractions(model, pair, radii: list[float], rng: np.random.Generator) -> list[float]:
-    """Fraction of valid ref and src points of the sampled gt patch pairs with a partner
-    within each radius."""
+    """Fraction of valid ref and src points of the gt patch pairs training would sample
+    (`sampled_targets`) with a partner within each radius."""
     net = model.model
     pyramid = net.pyramid(pair.ref_points, pair.src_points, list(net.cfg.neighbor_limits))
     transform = torch.from_numpy(pair.transform)
     with torch.no_grad():
         enc = net.encode(pyramid)
-        corr = node_correspondences(enc["ref"], enc["src"], transform, net.cfg.matching_radius)
-        ref_nodes, src_nodes, _ = sample_node_targets(*corr, rng)
+        _, ref_nodes, src_nodes = sampled_targets(net, enc, transform, rng)
         ref_pts, ref_masks, _, _ = enc["ref"].gather(ref_nodes)
         src_pts, src_masks, _, _ = enc["src"].gather(src_nodes)
     valid = int(ref_masks.sum() + src_masks.sum())

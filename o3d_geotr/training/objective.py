@@ -31,6 +31,16 @@ def patch_matching_scores(model: GeoTransformer, enc: dict, ref_nodes: torch.Ten
     return model.optimal_transport(scores, ref_masks, src_masks), (ref_pts, ref_masks), (src_pts, src_masks)
 
 
+def sampled_targets(model: GeoTransformer, enc: dict, transform: torch.Tensor,
+                    rng: np.random.Generator, cfg: LossConfig = LossConfig(),
+                    num_targets: int = NUM_TARGETS) -> tuple[tuple, torch.Tensor, torch.Tensor]:
+    """The gt superpoint correspondences of an encoded pair and the <= `num_targets` patch
+    pairs the fine loss is drawn on: (correspondences, ref nodes, src nodes)."""
+    corr = node_correspondences(enc["ref"], enc["src"], transform, model.cfg.matching_radius)
+    ref_nodes, src_nodes, _ = sample_node_targets(*corr, rng, num_targets, cfg.positive_overlap)
+    return corr, ref_nodes, src_nodes
+
+
 def _losses(enc: dict, corr: tuple, scores: torch.Tensor, ref_patch: tuple, src_patch: tuple,
             transform: torch.Tensor, cfg: LossConfig) -> PairLosses:
     coarse = coarse_matching_loss(enc["ref_feats_c"], enc["src_feats_c"], *corr, cfg)
@@ -49,8 +59,7 @@ def training_losses(model: GeoTransformer, pyramid: PointPyramid, transform: tor
     pair above the target overlap (nothing to learn from; the trainer skips it).
     """
     enc = model.encode(pyramid)
-    corr = node_correspondences(enc["ref"], enc["src"], transform, model.cfg.matching_radius)
-    ref_nodes, src_nodes, _ = sample_node_targets(*corr, rng, num_targets, cfg.positive_overlap)
+    corr, ref_nodes, src_nodes = sampled_targets(model, enc, transform, rng, cfg, num_targets)
     if len(ref_nodes) == 0:
         return None
     scores, ref_patch, src_patch = patch_matching_scores(model, enc, ref_nodes, src_nodes)
