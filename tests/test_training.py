@@ -434,3 +434,41 @@ def test_export_weights_with_inference_settings(synth_data, tmp_path):
         result = CliRunner().invoke(main, ["export-weights", str(tmp_path / "run"), str(out),
                                            "--inference", bad])
         assert result.exit_code == 2 and message in result.output and not out.exists(), result.output
+
+
+def test_export_weights_interpolated_with_the_base_run(synth_data, tmp_path):
+    """--interpolate-from BASE --alpha A exports (1 - A) * BASE + A * RUN weight for weight
+    (A = 0 and 1 give either run exactly); different models and A outside [0, 1] are refused."""
+    base = _trainer(synth_data, tmp_path / "base", steps=1)
+    base.start()
+    base.run()
+    tuned = _trainer(synth_data, tmp_path / "tuned", steps=2)
+    tuned.start(torch.load(tmp_path / "base" / "checkpoint.pth", weights_only=True))
+    tuned.run()
+    states = [torch.load(tmp_path / name / "checkpoint.pth", weights_only=True)["model"]
+              for name in ("base", "tuned")]
+    for alpha in (0.0, 0.25, 1.0):
+        out = tmp_path / f"mix{alpha}.pth"
+        result = CliRunner().invoke(main, ["export-weights", str(tmp_path / "tuned"), str(out),
+                                           "--interpolate-from", str(tmp_path / "base"),
+                                           "--alpha", str(alpha)])
+        assert result.exit_code == 0, result.output
+        saved = torch.load(out, weights_only=True)
+        assert saved["provenance"]["interpolated_from"]["alpha"] == alpha
+        for key, value in saved["model"].items():
+            expected = (1 - alpha) * states[0][key].double() + alpha * states[1][key].double() \
+                if value.is_floating_point() else states[1][key]
+            torch.testing.assert_close(value.double(), expected.double(), rtol=0, atol=1e-7,
+                                       msg=key)
+        if alpha in (0.0, 1.0):
+            assert all(torch.equal(v, states[int(alpha)][k]) for k, v in saved["model"].items())
+    load_model(tmp_path / "mix0.25.pth")
+    other = _trainer(synth_data, tmp_path / "other", config="3dmatch", steps=1)
+    other.start()
+    other.run()
+    for base_run, alpha, message in ((tmp_path / "other", "0.5", "different model configs"),
+                                     (tmp_path / "base", "1.5", "not in the range")):
+        out = tmp_path / "bad.pth"
+        result = CliRunner().invoke(main, ["export-weights", str(tmp_path / "tuned"), str(out),
+                                           "--interpolate-from", str(base_run), "--alpha", alpha])
+        assert result.exit_code == 2 and message in result.output and not out.exists(), result.output

@@ -158,14 +158,20 @@ def train_command(config_spec, data, run_dir, steps, device, resume, init_weight
 @click.option("--inference", default=None, metavar="JSON",
               help='Inference-only settings tuned on validation data, e.g. '
                    '\'{"num_correspondences": 1024, "lgr": {"acceptance_radius": 0.2}}\'.')
-def export_command(run: Path, out: Path, inference: str | None) -> None:
+@click.option("--interpolate-from", "base", default=None, type=click.Path(path_type=Path),
+              metavar="BASE", help="Run (or checkpoint) that RUN was fine-tuned from: export "
+              "(1 - alpha) * BASE + alpha * RUN (weight-space ensemble, WiSE-FT).")
+@click.option("--alpha", default=0.5, show_default=True, type=click.FloatRange(0.0, 1.0),
+              help="Weight of RUN with --interpolate-from.")
+def export_command(run: Path, out: Path, inference: str | None, base: Path | None,
+                   alpha: float) -> None:
     """Write the inference weights of training RUN (folder or checkpoint.pth) to OUT, for
     `load_model(OUT)` / `--model OUT` (model, config, neighbour limits, provenance)."""
     try:
         settings = json.loads(inference) if inference else None
         if settings is not None and not isinstance(settings, dict):
             raise ValueError("--inference must be a JSON object")
-        path = export_weights(run, out, settings)
+        path = export_weights(run, out, settings, base=base, alpha=alpha)
     except json.JSONDecodeError as err:
         raise click.UsageError(f"--inference is not valid JSON: {err}") from None
     except ValueError as err:
