@@ -9,6 +9,7 @@ import pytest
 import o3d_geotr
 from o3d_geotr import api
 from pipelines.evaluation.pairs import transformation_rmse
+from pipelines.evaluation.rotations import motions_about_centroid, rotated_pair_errors
 from pipelines.io_formats import read_gt_info
 
 from conftest import require_shared
@@ -24,12 +25,30 @@ def test_bundled_weights_ship_inside_the_package_and_load_by_default():
     assert model.cfg.lite
 
 
-def test_bundled_model_registers_the_real_demo_pair_deterministically():
+def _demo_pair():
     folder = require_shared("data", "demo_pair")
     src, ref, gt = (np.load(folder / f) for f in ("src.npy", "ref.npy", "gt.npy"))
     info = read_gt_info(require_shared("data", "3dmatch_benchmark", "3DMatch", "7-scenes-redkitchen",
                                        "gt.info")).matrices[(0, 6)]
+    return src, ref, gt, info
+
+
+def test_bundled_model_registers_the_real_demo_pair_deterministically():
+    src, ref, gt, info = _demo_pair()
     first = np.asarray(o3d_geotr.registration_geotransformer(src, ref).transformation)
     again = np.asarray(o3d_geotr.registration_geotransformer(src, ref).transformation)
     np.testing.assert_array_equal(first, again)
     assert transformation_rmse(first, gt, info) < 0.2
+
+
+def test_bundled_model_registers_the_real_demo_pair_in_most_orientations():
+    """One orientation of one real pair is a single trial (the backbone is not rotation
+    invariant): the bundled model must also register the pair under random rotations of its
+    source (8 of 8 for the shipped weights, 19 of 24 with bench/real_pair_rotations.py; the
+    previous bundled weights got 7 of 24)."""
+    src, ref, gt, info = _demo_pair()
+    model = o3d_geotr.load_model()
+    errors = rotated_pair_errors(
+        lambda s, r: np.asarray(o3d_geotr.registration_geotransformer(s, r, model=model).transformation),
+        src, ref, gt, info, motions_about_centroid(src, 8, seed=0)[1:])
+    assert (errors < 0.2).sum() >= 6, errors

@@ -195,3 +195,26 @@ def test_split_layout_finds_gt_and_clouds(tmp_path):
 def test_pairs_geotransformer_without_weights_fails_before_registering(toy_dataset, without_bundled_weights):
     with pytest.raises(ValueError, match="weights"):
         evaluate_pairs(toy_dataset, ["fpfh-ransac", "geotransformer"], load_config())
+
+
+def test_rotated_pair_errors_compose_the_motion_with_the_estimate():
+    """An oracle that returns the true transform of each rotated copy scores 0 on every trial;
+    one that ignores the rotation is right only on the identity trial."""
+    from pipelines.evaluation.rotations import motions_about_centroid, rotated_pair_errors
+    rng = np.random.default_rng(0)
+    source = rng.uniform(-1, 1, (50, 3))
+    truth = np.eye(4)
+    truth[:3, 3] = (0.3, -0.2, 0.1)
+    target = source + truth[:3, 3]
+    motions = motions_about_centroid(source, 5, seed=3)
+    assert len(motions) == 6 and np.array_equal(motions[0], np.eye(4))
+    for motion in motions[1:]:
+        np.testing.assert_allclose(motion[:3, :3] @ motion[:3, :3].T, np.eye(3), atol=1e-12)
+        np.testing.assert_allclose(source.mean(0) @ motion[:3, :3].T + motion[:3, 3],
+                                   source.mean(0), atol=1e-12)
+    information = np.eye(6) * len(source)
+    oracle = iter(truth @ np.linalg.inv(m) for m in motions)
+    np.testing.assert_allclose(rotated_pair_errors(lambda s, t: next(oracle), source, target,
+                                                   truth, information, motions), 0, atol=1e-9)
+    naive = rotated_pair_errors(lambda s, t: truth, source, target, truth, information, motions)
+    assert naive[0] < 1e-12 and (naive[1:] > 0.1).all()
