@@ -54,18 +54,28 @@ def band_recall(folder: Path, band: str, config: dict,
     return result
 
 
-def demo_pair_rmse(weights: str | None) -> float | None:
-    import o3d_geotr
-    from pipelines.evaluation.pairs import transformation_rmse
+def load_demo_pair() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """The real 3DMatch demo pair in ../shared: (src, ref, gt src -> ref, gt.info 6x6), or None
+    where ../shared lacks it."""
     from pipelines.io_formats import read_gt_info
     folder = SHARED / "data" / "demo_pair"
     if not folder.is_dir():
         return None
     src, ref, gt = (np.load(folder / f) for f in ("src.npy", "ref.npy", "gt.npy"))
-    model = o3d_geotr.load_model(weights)
-    estimate = np.asarray(o3d_geotr.registration_geotransformer(src, ref, model=model).transformation)
     info = read_gt_info(SHARED / "data" / "3dmatch_benchmark" / "3DMatch" / "7-scenes-redkitchen"
                         / "gt.info").matrices[(0, 6)]
+    return src, ref, gt, info
+
+
+def demo_pair_rmse(weights: str | None) -> float | None:
+    import o3d_geotr
+    from pipelines.evaluation.pairs import transformation_rmse
+    pair = load_demo_pair()
+    if pair is None:
+        return None
+    src, ref, gt, info = pair
+    model = o3d_geotr.load_model(weights)
+    estimate = np.asarray(o3d_geotr.registration_geotransformer(src, ref, model=model).transformation)
     return transformation_rmse(estimate, gt, info)
 
 

@@ -21,10 +21,7 @@ import open3d as o3d
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-SHARED = ROOT.parent / "shared"
-DEMO = SHARED / "data" / "demo_pair"
-GT_INFO = SHARED / "data" / "3dmatch_benchmark" / "3DMatch" / "7-scenes-redkitchen" / "gt.info"
-FPFH_VOXEL = 0.05
+from accuracy import LABELS, PAIR_CONFIG, load_demo_pair  # noqa: E402  (bench/ is the script's folder)
 
 
 def cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
@@ -38,27 +35,24 @@ def main() -> None:
     parser.add_argument("--rotations", type=int, default=12, help="random source rotations")
     parser.add_argument("--seed", type=int, default=0, help="seed of the rotations")
     args = parser.parse_args()
-    if not DEMO.is_dir():
-        parser.error(f"the real demo pair is missing: {DEMO}")
-    import o3d_geotr
-    from o3d_geotr.baselines import registration_fpfh_ransac
+    pair = load_demo_pair()
+    if pair is None:
+        parser.error("the real demo pair is missing from ../shared/data/demo_pair")
     from pipelines.evaluation.rotations import motions_about_centroid, rotated_pair_errors
-    from pipelines.io_formats import read_gt_info
-    src, ref, gt = (np.load(DEMO / name) for name in ("src.npy", "ref.npy", "gt.npy"))
-    info = read_gt_info(GT_INFO).matrices[(0, 6)]
+    from pipelines.reconstruction.backends import register_global
+    src, ref, gt, info = pair
     motions = motions_about_centroid(src, args.rotations, args.seed)
-    backends = {"FPFH+RANSAC 5 cm": lambda s, r: np.asarray(registration_fpfh_ransac(
-        cloud(s), cloud(r), voxel_size=FPFH_VOXEL, seed=0).transformation)}
-    for weights in args.weights:
-        model = o3d_geotr.load_model(weights)
-        backends[f"GeoTransformer {weights or '(bundled)'}"] = (
-            lambda s, r, model=model: np.asarray(o3d_geotr.registration_geotransformer(
-                s, r, model=model).transformation))
+    # the accuracy benchmark's back-ends and settings, one entry per weight file
+    runs = [(LABELS["fpfh-ransac"], "fpfh-ransac", PAIR_CONFIG)] + [
+        (f"{LABELS['geotransformer']} {weights or '(bundled)'}", "geotransformer",
+         {**PAIR_CONFIG, "geotransformer_weights": weights or ""}) for weights in args.weights]
     print(f"real demo pair (7-scenes-redkitchen 0-6), as given + {args.rotations} source rotations "
           f"(seed {args.seed}); registered: RMSE < 0.2 m")
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        for label, register in backends.items():
-            errors = rotated_pair_errors(register, src, ref, gt, info, motions)
+        for label, backend, config in runs:
+            errors = rotated_pair_errors(
+                lambda s, r: np.asarray(register_global(backend, cloud(s), cloud(r), config).transformation),
+                src, ref, gt, info, motions)
             rotated = errors[1:]
             print(f"{label:70s} as given {errors[0]:.3f} m  rotated registered "
                   f"{int((rotated < 0.2).sum()):2d}/{len(rotated)}  median {np.median(rotated):.3f} m",

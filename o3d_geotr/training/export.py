@@ -88,7 +88,7 @@ def read_run_checkpoint(run: str | os.PathLike) -> dict:
 
 def export_weights(run: str | os.PathLike, out: str | os.PathLike,
                    inference: dict | None = None, base: str | os.PathLike | None = None,
-                   alpha: float = 1.0) -> Path:
+                   alpha: float = 0.5) -> Path:
     """Write the inference weights of `run` (a run folder or its checkpoint file) to `out`,
     interpolated with those of run `base` if given (see `interpolate_weights`), with
     `inference` settings (see `with_inference_settings`) if given."""
