@@ -23,5 +23,5 @@ $PY -c "import torch" 2>/dev/null || $PY -m pip install -q "torch==2.13.0"
 $PY -m pip install -q -e ".[test]"
 
 if [ "${1:-}" != "--no-run" ]; then
-  o3d-geotr reconstruct --backend fpfh-ransac --out reconstruction  # until the bundled weights beat it (MODEL_CARD.md)
+  o3d-geotr reconstruct --out reconstruction   # default back-end: the bundled GeoTransformer (MODEL_CARD.md)
 fi

@@ -22,6 +22,7 @@ from .inputs import (as_points, check_not_empty, drop_non_finite, limit_points, 
                      warn_if_wrong_units)
 from .model import GeoTransformer
 from .ops.pyramid import calibrate_neighbor_limits
+from .registration.orientations import apply_motion, motions_about_centroid, pooled_inlier_counts
 from .registration.procrustes import weighted_procrustes
 from .registration.ransac import ransac_correspondences
 
@@ -127,38 +128,61 @@ class GeoTransformerRegistration:
 
     # -- matching -----------------------------------------------------------------------
     def match(self, source, target, voxel_size: float | str | None = MODEL_VOXEL, scale: float | None = None,
-              max_points: int | None = 30000, estimation: str = "lgr", seed: int = 0
-              ) -> Correspondences:
-        """Correspondences and transformation (source -> target) for a pair of clouds."""
+              max_points: int | None = 30000, estimation: str = "lgr", seed: int = 0,
+              orientations: int | None = None) -> Correspondences:
+        """Correspondences and transformation (source -> target) for a pair of clouds.
+
+        orientations: network passes over rotated copies of the source (the identity first,
+        then seeded random rotations about its centroid); the pass whose estimate most of the
+        pooled correspondences agree with wins (`registration.orientations`). None: the
+        model's setting (`orientations` in its config; 1 is the paper's single pass)."""
         if estimation not in ESTIMATIONS:
             raise ValueError(f"estimation must be one of {', '.join(ESTIMATIONS)}, got {estimation!r}")
-        timings = {}
+        orientations = self.cfg.orientations if orientations is None else orientations
+        if not (isinstance(orientations, int) and orientations >= 1):
+            raise ValueError(f"orientations must be a whole number >= 1 (1: one pass, as in the "
+                             f"paper), got {orientations!r}")
+        timings = {"preprocess": 0.0, "network": 0.0}
         t0 = time.perf_counter()
         voxel_size = self.input_voxel_size(voxel_size)
         src = self._prepare(source, "source", voxel_size, scale, max_points, seed)
         ref = self._prepare(target, "target", voxel_size, scale, max_points, seed)
-        pyramid = self.model.pyramid(ref.points, src.points, self._limits(ref.points, src.points))
-        self._check_superpoints(pyramid, len(ref.points), len(src.points))
-        timings["preprocess"] = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        with torch.no_grad():
-            out = self.model(pyramid)
-        timings["network"] = time.perf_counter() - t0
+        timings["preprocess"] += time.perf_counter() - t0
+        passes = [self._network_pass(src.points, ref.points, motion, timings)
+                  for motion in motions_about_centroid(src.points, orientations - 1, seed)]
+        src_pts, ref_pts, scores, transform, counts = passes[0] if len(passes) == 1 else _best_pass(
+            passes, self.cfg.matching_radius)
         factor = 1.0 if scale is None else float(scale)
-        src_pts = out["src_corr_points"].double().cpu().numpy() / factor
-        ref_pts = out["ref_corr_points"].double().cpu().numpy() / factor
-        scores = out["corr_scores"].double().cpu().numpy()
-        transform = out["estimated_transform"].double().cpu().numpy()
+        src_pts, ref_pts = src_pts / factor, ref_pts / factor
         transform[:3, 3] /= factor
         t0 = time.perf_counter()
         if estimation != "lgr" and len(scores) >= 3:
             transform = _estimate(src_pts, ref_pts, scores, estimation, self.cfg.lgr.acceptance_radius / factor, seed)
         timings["estimation"] = time.perf_counter() - t0
-        counts = {"source_points": len(src.points), "target_points": len(ref.points),
-                  "source_superpoints": int(pyramid.lengths[-1][1]),
-                  "target_superpoints": int(pyramid.lengths[-1][0])}
         return Correspondences(src_pts, ref_pts, scores, _nearest_rows(src, src_pts),
                                _nearest_rows(ref, ref_pts), transform, timings, counts)
+
+    def _network_pass(self, src_points: np.ndarray, ref_points: np.ndarray, motion: np.ndarray,
+                      timings: dict) -> tuple:
+        """One network pass on the source moved by `motion` (model units): correspondences
+        and transform mapped back to the unmoved source, and the pass's point counts."""
+        t0 = time.perf_counter()
+        moved = apply_motion(src_points, motion).astype(np.float32)
+        pyramid = self.model.pyramid(ref_points, moved, self._limits(ref_points, moved))
+        self._check_superpoints(pyramid, len(ref_points), len(moved))
+        timings["preprocess"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        with torch.no_grad():
+            out = self.model(pyramid)
+        timings["network"] += time.perf_counter() - t0
+        back = np.linalg.inv(motion)
+        src_pts = apply_motion(out["src_corr_points"].double().cpu().numpy(), back)
+        transform = out["estimated_transform"].double().cpu().numpy() @ motion
+        counts = {"source_points": len(src_points), "target_points": len(ref_points),
+                  "source_superpoints": int(pyramid.lengths[-1][1]),
+                  "target_superpoints": int(pyramid.lengths[-1][0])}
+        return (src_pts, out["ref_corr_points"].double().cpu().numpy(),
+                out["corr_scores"].double().cpu().numpy(), transform, counts)
 
     def register(self, source, target, voxel_size: float | str | None = MODEL_VOXEL,
                  max_correspondence_distance: float | None = None, **kwargs) -> reg.RegistrationResult:
@@ -169,6 +193,15 @@ class GeoTransformerRegistration:
         if max_correspondence_distance is None:
             max_correspondence_distance = 1.5 * (voxel_size or self.cfg.voxel_size) / scale
         return evaluate(source, target, corr.transformation, max_correspondence_distance)
+
+
+def _best_pass(passes: list[tuple], radius: float) -> tuple:
+    """The pass whose transform maps most of all passes' correspondences within `radius`
+    (the first on ties, so the unrotated pass wins when passes agree)."""
+    source = np.concatenate([p[0] for p in passes])
+    target = np.concatenate([p[1] for p in passes])
+    counts = pooled_inlier_counts([p[3] for p in passes], source, target, radius)
+    return passes[int(np.argmax(counts))]
 
 
 def _nearest_rows(prepared: _Prepared, points: np.ndarray) -> np.ndarray:

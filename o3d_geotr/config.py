@@ -45,6 +45,8 @@ class GeoTransformerConfig:
     dual_normalization: bool = True
     num_sinkhorn_iterations: int = 100
     lgr: LGRConfig = field(default_factory=LGRConfig)
+    # Inference: network passes over rotated copies of the source (registration.orientations).
+    orientations: int = 1           # 1: the paper's single pass
 
     @property
     def init_radius(self) -> float:

@@ -51,7 +51,7 @@ def read_cloud(path: Path) -> o3d.geometry.PointCloud:
 
 
 def run_backend(backend: str, source, target, model: str | None, config: str, voxel_size: float | str,
-                scale: float | None, seed: int, device: str):
+                scale: float | None, seed: int, device: str, orientations: int | None = None):
     """The back-end's RegistrationResult for source -> target."""
     if backend == "fpfh-ransac":
         from o3d_geotr.baselines import registration_fpfh_ransac
@@ -62,7 +62,8 @@ def run_backend(backend: str, source, target, model: str | None, config: str, vo
     import o3d_geotr
     registration = o3d_geotr.load_model(model, config=config, device=device)
     return o3d_geotr.registration_geotransformer(source, target, model=registration,
-                                                 voxel_size=voxel_size, scale=scale, seed=seed)
+                                                 voxel_size=voxel_size, scale=scale, seed=seed,
+                                                 orientations=orientations)
 
 
 def result_dict(result, seconds: float, backend: str) -> dict:
@@ -84,13 +85,16 @@ def result_dict(result, seconds: float, backend: str) -> dict:
                    "fpfh-ransac/fgr).")
 @click.option("--scale", type=float, default=None, help="Factor to metres, e.g. 0.001 for millimetres.")
 @click.option("--seed", type=int, default=0, show_default=True)
+@click.option("--orientations", type=click.IntRange(min=1), default=None,
+              help="GeoTransformer passes over rotated copies of the source, the best kept "
+                   "(default: the model's setting; 1: one pass, fastest).")
 @click.option("--device", default="cpu", show_default=True)
 @click.option("--output", type=click.Path(path_type=Path), default=None, help="Write the result as JSON.")
 @click.option("--aligned", type=click.Path(path_type=Path), default=None,
               help="Write the source transformed onto the target (PLY).")
 def register_command(source: Path, target: Path, backend: str, model: str | None, config: str,
-                     voxel_size: float | None, scale: float | None, seed: int, device: str,
-                     output: Path | None, aligned: Path | None) -> None:
+                     voxel_size: float | None, scale: float | None, seed: int,
+                     orientations: int | None, device: str, output: Path | None, aligned: Path | None) -> None:
     """Register SOURCE onto TARGET; print the 4x4 transform (source -> target)."""
     source_cloud, target_cloud = read_cloud(source), read_cloud(target)
     if voxel_size is None:
@@ -100,7 +104,7 @@ def register_command(source: Path, target: Path, backend: str, model: str | None
         warnings.simplefilter("always")
         try:
             result = run_backend(backend, source_cloud, target_cloud, model, config, voxel_size,
-                                 scale, seed, device)
+                                 scale, seed, device, orientations)
         except ValueError as err:
             raise InputFileError(str(err)) from None
     seconds = time.perf_counter() - start

@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 
 import o3d_geotr
 from cli import main
+from o3d_geotr.registration.orientations import motions_about_centroid
 
 reg = o3d.pipelines.registration
 
@@ -128,6 +129,33 @@ def test_other_estimations_on_the_same_correspondences(golden_model, moved_pair,
     np.testing.assert_allclose(rotation @ rotation.T, np.eye(3), atol=1e-6)
     if estimation == "ransac":
         assert np.linalg.norm(corr.transformation[:3, 3] - motion[:3, 3]) < 0.1
+
+
+def test_orientation_ensemble_keeps_the_pass_most_correspondences_agree_with(golden_model, moved_pair):
+    """orientations=3 equals the straightforward path: three single passes on rotated copies
+    of the source, estimates mapped back, the one most pooled correspondences fit wins."""
+    source, target, _ = moved_pair
+    source = source.astype(np.float32)
+    ensemble = golden_model.match(source, target, voxel_size=None, max_points=None,
+                                  orientations=3, seed=4)
+    motions = motions_about_centroid(source, 2, seed=4)
+    singles = [golden_model.match(apply(motion, source), target, voxel_size=None, max_points=None,
+                                  orientations=1) for motion in motions]
+    estimates = [single.transformation @ motion for single, motion in zip(singles, motions)]
+    pooled_source = np.concatenate([apply(np.linalg.inv(m), s.source_points) for s, m in zip(singles, motions)])
+    pooled_target = np.concatenate([s.target_points for s in singles])
+    fits = [np.sum(np.linalg.norm(apply(t, pooled_source) - pooled_target, axis=1)
+                   < golden_model.cfg.matching_radius) for t in estimates]
+    best = int(np.argmax(fits))
+    np.testing.assert_allclose(ensemble.transformation, estimates[best], atol=1e-9)
+    np.testing.assert_allclose(ensemble.source_points,
+                               apply(np.linalg.inv(motions[best]), singles[best].source_points), atol=1e-9)
+    np.testing.assert_array_equal(ensemble.scores, singles[best].scores)
+    one = golden_model.match(source, target, voxel_size=None, max_points=None)
+    np.testing.assert_array_equal(one.transformation, singles[0].transformation)
+    for bad in (0, 2.5, "3"):
+        with pytest.raises(ValueError, match="orientations must be a whole number"):
+            golden_model.match(source, target, orientations=bad)
 
 
 def test_information_matrix_follows_open3d(result, moved_pair):

@@ -22,7 +22,7 @@ def test_bundled_weights_ship_inside_the_package_and_load_by_default():
     assert api.DEFAULT_WEIGHTS.stat().st_size <= MAX_SHIPPED_BYTES
     model = o3d_geotr.load_model()
     assert model.cfg.voxel_size == pytest.approx(0.05)
-    assert model.cfg.lite
+    assert model.cfg.lite and model.cfg.orientations == 3
 
 
 def _demo_pair():
@@ -44,8 +44,9 @@ def test_bundled_model_registers_the_real_demo_pair_deterministically():
 def test_bundled_model_registers_the_real_demo_pair_in_most_orientations():
     """One orientation of one real pair is a single trial (the backbone is not rotation
     invariant): the bundled model must also register the pair under random rotations of its
-    source (8 of 8 for the shipped weights, 19 of 24 with bench/real_pair_rotations.py; the
-    previous bundled weights got 7 of 24)."""
+    source (8 of 8 for the shipped weights with their 3-orientation ensemble, 23 of 24 with
+    bench/real_pair_rotations.py; the same weights in one pass 19 of 24, the weights bundled
+    before session 7 3 of 8 here and 7 of 24)."""
     src, ref, gt, info = _demo_pair()
     model = o3d_geotr.load_model()
     errors = rotated_pair_errors(

@@ -27,6 +27,7 @@ from conftest import require_shared
 from o3d_geotr import load_model
 from o3d_geotr.config import get_config
 from o3d_geotr.training.augmentation import AugmentConfig, augment_pair
+from o3d_geotr.training.averaging import WeightAverage
 from o3d_geotr.training.datasets import (PairDataset, PairRecord, fragment_folder_pairs, predator_pairs,
                                          read_points, select_overlap, split_scenes)
 from o3d_geotr.training.losses import (LossConfig, coarse_matching_loss, point_matching_labels,
@@ -331,6 +332,50 @@ def test_resume_equals_an_uninterrupted_run(synth_data, tmp_path):
         _trainer(synth_data, tmp_path / "parts", steps=4, seed=5).resume()
 
 
+def test_weight_average_is_the_moving_average_of_the_steps():
+    model = torch.nn.Linear(3, 2)
+    first = {k: v.clone() for k, v in model.state_dict().items()}
+    average = WeightAverage(model, decay=0.75)
+    with torch.no_grad():
+        model.weight.add_(1.0)
+    average.update(model)
+    expected = 0.75 * first["weight"] + 0.25 * model.weight
+    torch.testing.assert_close(average.state_dict()["weight"], expected, rtol=0, atol=1e-7)
+    with average.applied(model):
+        assert torch.equal(model.weight, average.state_dict()["weight"])
+    assert torch.equal(model.weight, first["weight"] + 1.0)
+    with pytest.raises(ValueError, match="decay"):
+        WeightAverage(model, decay=1.0)
+
+
+def test_weight_average_resumes_exactly_validates_and_is_exported(synth_data, tmp_path):
+    """ema_decay > 0: the average is checkpointed (2 + 2 resumed steps = 4 steps), validation
+    measures the averaged weights, and export-weights writes them."""
+    whole = _trainer(synth_data, tmp_path / "whole", steps=4, ema_decay=0.5)
+    whole.start()
+    whole.run()
+    first = _trainer(synth_data, tmp_path / "parts", steps=2, ema_decay=0.5)
+    first.start()
+    first.run()
+    second = _trainer(synth_data, tmp_path / "parts", steps=4, ema_decay=0.5)
+    second.resume()
+    second.run()
+    averaged = whole.average.state_dict()
+    for key, value in averaged.items():
+        assert torch.equal(value, second.average.state_dict()[key]), key
+    assert not all(torch.equal(v, whole.model.state_dict()[k]) for k, v in averaged.items())
+    plain = _trainer(synth_data, tmp_path / "plain", steps=4)
+    plain.start()
+    plain.model.load_state_dict(averaged)
+    assert whole.validate() == {**plain.validate(), "step": whole.step}
+    out = tmp_path / "averaged.pth"
+    result = CliRunner().invoke(main, ["export-weights", str(tmp_path / "whole"), str(out)])
+    assert result.exit_code == 0, result.output
+    saved = torch.load(out, weights_only=True)
+    assert saved["provenance"]["weights"] == "moving average"
+    assert all(torch.equal(v, averaged[k]) for k, v in saved["model"].items())
+
+
 def test_stop_signal_checkpoints_and_resumes(synth_data, tmp_path):
     trainer = _trainer(synth_data, tmp_path / "run", steps=1000)
     trainer.start()
@@ -428,6 +473,13 @@ def test_export_weights_with_inference_settings(synth_data, tmp_path):
     assert model.model.cfg.num_correspondences == 64 and model.model.cfg.lgr.acceptance_radius == 0.2
     assert model.model.cfg.lgr.k == trainer.model_cfg.lgr.k
     assert torch.load(exported, weights_only=True)["provenance"]["inference_settings"] == json.loads(settings)
+    again = tmp_path / "again.pth"   # exporting an export adds to its settings
+    result = CliRunner().invoke(main, ["export-weights", str(exported), str(again),
+                                       "--inference", '{"orientations": 3}'])
+    assert result.exit_code == 0, result.output
+    assert torch.load(again, weights_only=True)["provenance"]["inference_settings"] == {
+        **json.loads(settings), "orientations": 3}
+    assert load_model(again).cfg.orientations == 3 and load_model(again).cfg.num_correspondences == 64
     for bad, message in (('{"hidden_dim": 64}', "not inference-only"), ("{nope", "not valid JSON"),
                          ('{"lgr": {"radius": 1}}', "radius")):
         out = tmp_path / "bad.pth"

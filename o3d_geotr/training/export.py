@@ -21,11 +21,13 @@ from .state import CHECKPOINT
 PROVENANCE_KEYS = ("step", "training")
 #: Model config keys that only change inference (no weight depends on them): settings tuned
 #: on validation data after training may override them at export.
-INFERENCE_KEYS = ("num_correspondences", "dual_normalization", "num_sinkhorn_iterations")
+INFERENCE_KEYS = ("num_correspondences", "dual_normalization", "num_sinkhorn_iterations",
+                  "orientations")
 
 
 def inference_weights(checkpoint: dict) -> dict:
-    """The part of a training checkpoint that inference needs, plus its provenance."""
+    """The part of a training checkpoint that inference needs (its weight average where the
+    run keeps one), plus its provenance."""
     missing = [key for key in ("model", "config", "neighbor_limits") if key not in checkpoint]
     if missing:
         raise ValueError(f"not a training checkpoint of this project (missing {', '.join(missing)})")
@@ -34,23 +36,33 @@ def inference_weights(checkpoint: dict) -> dict:
     else:
         validation = checkpoint.get("history", {}).get("validation", [])
         provenance = {**{k: checkpoint[k] for k in PROVENANCE_KEYS if k in checkpoint},
-                      "last_validation": validation[-1] if validation else None}
-    return {"model": checkpoint["model"], "config": checkpoint["config"],
+                      "last_validation": validation[-1] if validation else None,
+                      "weights": "moving average" if "average" in checkpoint else "last step"}
+    return {"model": checkpoint.get("average", checkpoint["model"]), "config": checkpoint["config"],
             "neighbor_limits": list(checkpoint["neighbor_limits"]), "provenance": provenance}
 
 
 def with_inference_settings(weights: dict, settings: dict) -> dict:
     """`weights` with inference-only config keys replaced (INFERENCE_KEYS, and "lgr": {...}
-    for local-to-global registration keys); recorded in the provenance."""
+    for local-to-global registration keys); recorded in the provenance, on top of settings
+    an earlier export applied."""
     unknown = sorted(set(settings) - set(INFERENCE_KEYS) - {"lgr"})
     if unknown:
         raise ValueError(f"not inference-only settings: {', '.join(unknown)} (allowed: "
                          f"{', '.join(INFERENCE_KEYS)}, lgr)")
-    config = {**weights["config"], **{k: v for k, v in settings.items() if k != "lgr"}}
-    config["lgr"] = {**config.get("lgr", {}), **settings.get("lgr", {})}
+    config = _merged(weights["config"], settings)
     config_from_dict(config)   # unknown lgr keys fail here, not at load time
+    earlier = weights["provenance"].get("inference_settings", {})
     return {**weights, "config": config,
-            "provenance": {**weights["provenance"], "inference_settings": settings}}
+            "provenance": {**weights["provenance"], "inference_settings": _merged(earlier, settings)}}
+
+
+def _merged(config: dict, settings: dict) -> dict:
+    """`config` with `settings` on top, the nested "lgr" dict merged key by key."""
+    merged = {**config, **{k: v for k, v in settings.items() if k != "lgr"}}
+    if "lgr" in config or "lgr" in settings:
+        merged["lgr"] = {**config.get("lgr", {}), **settings.get("lgr", {})}
+    return merged
 
 
 def interpolate_weights(base: dict, fine_tuned: dict, alpha: float) -> dict:

@@ -29,6 +29,7 @@ class TrainConfig:
     min_overlap: float = 0.1         # training pairs: min_overlap < overlap <= max_overlap
     max_overlap: float = 1.0
     input_voxel_size: float | None = None   # voxelise clouds at load (None: as stored)
+    ema_decay: float = 0.0           # > 0: also keep an exponential moving average of the weights
     augment: AugmentConfig = AugmentConfig()
     loss: LossConfig = LossConfig()
 
@@ -40,6 +41,9 @@ class TrainConfig:
             raise ValueError("val_every and val_pairs must be >= 0")
         if not (self.learning_rate > 0 and 0 < self.lr_decay <= 1 and self.grad_clip_norm > 0):
             raise ValueError("learning_rate and grad_clip_norm must be positive, 0 < lr_decay <= 1")
+        if not 0.0 <= self.ema_decay < 1.0:
+            raise ValueError(f"ema_decay must lie in [0, 1) (0: no moving average; 0.999 averages "
+                             f"over about the last 1000 steps), got {self.ema_decay}")
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)

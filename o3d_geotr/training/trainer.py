@@ -27,6 +27,7 @@ from ..checkpoint import check_state_dict
 from ..config import GeoTransformerConfig, config_from_dict
 from ..model import GeoTransformer
 from ..ops.pyramid import calibrate_neighbor_limits
+from .averaging import WeightAverage
 from .datasets import PairDataset, RegistrationPair
 from .metrics import pair_metrics, summarize
 from .objective import inference_losses, training_losses
@@ -102,6 +103,7 @@ class Trainer:
         self.model_cfg = model_cfg
         self.model: GeoTransformer | None = None
         self.optimizer: torch.optim.Optimizer | None = None
+        self.average: WeightAverage | None = None
         self.step = 0
         self.history: dict = {"train": [], "validation": []}
 
@@ -142,6 +144,8 @@ class Trainer:
         if init is not None:
             check_state_dict(self.model, init["model"], self.model_cfg.name)
             self.model.load_state_dict(init["model"], strict=True)
+        if self.cfg.ema_decay > 0:
+            self.average = WeightAverage(self.model, self.cfg.ema_decay)
         np.random.seed(self.cfg.seed)
         atomic_write_text(self.run_dir / RUN_CONFIG, json.dumps(self._run_config(), indent=1) + "\n")
         self.save()
@@ -156,6 +160,9 @@ class Trainer:
         self._build(config_from_dict(checkpoint["config"]))
         self.model.load_state_dict(checkpoint["model"])
         self.optimizer.load_state_dict(checkpoint["optimizer"])
+        if self.cfg.ema_decay > 0:
+            self.average = WeightAverage(self.model, self.cfg.ema_decay)
+            self.average.load_state_dict(checkpoint["average"])
         self.step = int(checkpoint["step"])
         self.history = checkpoint["history"]
         restore_rng_states(checkpoint["rng"])
@@ -166,6 +173,8 @@ class Trainer:
                    "neighbor_limits": list(self.model_cfg.neighbor_limits),
                    "optimizer": self.optimizer.state_dict(), "step": self.step,
                    "training": self.cfg.to_dict(), "history": self.history, "rng": rng_states()}
+        if self.average is not None:
+            payload["average"] = self.average.state_dict()
         path = save_checkpoint(self.run_dir, payload)
         atomic_write_text(self.run_dir / HISTORY, json.dumps(self.history, indent=1) + "\n")
         return path
@@ -196,6 +205,8 @@ class Trainer:
         if not torch.isfinite(grad_norm):   # never let one bad pair turn the weights into NaN
             return None
         self.optimizer.step()
+        if self.average is not None:
+            self.average.update(self.model)
         return {"step": self.step, "loss": float(losses.total.detach()),
                 "coarse": float(losses.coarse.detach()), "fine": float(losses.fine.detach()),
                 "grad_norm": float(grad_norm)}
@@ -203,7 +214,14 @@ class Trainer:
     @torch.no_grad()
     def validate(self) -> dict:
         """PIR, IR, FMR, RR (and eval-mode losses) on `val_pairs` held-out pairs spread evenly
-        over the validation set (the same pairs every time)."""
+        over the validation set (the same pairs every time), of the weight average if the run
+        keeps one (the weights it exports)."""
+        if self.average is not None:
+            with self.average.applied(self.model):
+                return self._validate()
+        return self._validate()
+
+    def _validate(self) -> dict:
         self.model.eval()
         per_pair, losses = [], []
         try:

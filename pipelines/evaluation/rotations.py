@@ -8,22 +8,12 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+from o3d_geotr.registration.orientations import apply_motion, motions_about_centroid
 
 from .pairs import transformation_rmse
 
-
-def motions_about_centroid(points: np.ndarray, count: int, seed: int) -> list[np.ndarray]:
-    """The identity, then `count` random rigid motions (4x4) that rotate `points` about
-    their centroid, uniform over rotations, seeded."""
-    centroid = np.asarray(points, np.float64).mean(0)
-    motions = [np.eye(4)]
-    for rotation in Rotation.random(count, random_state=seed).as_matrix():
-        motion = np.eye(4)
-        motion[:3, :3] = rotation
-        motion[:3, 3] = centroid - rotation @ centroid
-        motions.append(motion)
-    return motions
+__all__ = ["motions_about_centroid", "rotated_pair_errors"]
 
 
 def rotated_pair_errors(register: Callable[[np.ndarray, np.ndarray], np.ndarray],
@@ -33,7 +23,7 @@ def rotated_pair_errors(register: Callable[[np.ndarray, np.ndarray], np.ndarray]
     applied to the source; the estimate is composed with the motion before comparing."""
     errors = []
     for motion in motions:
-        moved = source @ motion[:3, :3].T + motion[:3, 3]
+        moved = apply_motion(source, motion)
         errors.append(transformation_rmse(register(moved, target) @ motion, ground_truth,
                                           information))
     return np.array(errors)

@@ -10,6 +10,7 @@ Every problem is a ValueError that names the file and the fix.
 from __future__ import annotations
 
 import re
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
@@ -169,10 +170,10 @@ def _check_depth_scale(sequence: RGBDSequence, config: Mapping[str, Any]) -> Non
                          f"{sequence.depth_scale:g}; expected {low}-{high} m for an indoor RGB-D "
                          "scan. Set depth_scale to the depth units per metre (1000 for "
                          "millimetre PNGs, 5000 for TUM)")
-    if median > config["depth_max"]:
-        raise ValueError(f"{depth_path}: median depth {median:.3g} m is beyond depth_max "
-                         f"{config['depth_max']} m, so most pixels would be ignored; raise "
-                         "depth_max or check depth_scale")
+    if median > config["depth_max"]:   # plausible units, far view: fusion keeps the near part
+        warnings.warn(f"{depth_path}: median depth {median:.3g} m is beyond depth_max "
+                      f"{config['depth_max']} m, so most of its pixels are ignored; raise "
+                      "depth_max if the scan is of a large room", stacklevel=2)
 
 
 def discover_rgbd_sequence(root: str | Path, config: Mapping[str, Any]) -> RGBDSequence:
