@@ -6,6 +6,7 @@ correspondence_set are Open3D's own evaluation at `max_correspondence_distance`.
 """
 from __future__ import annotations
 
+import numbers
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -139,9 +140,11 @@ class GeoTransformerRegistration:
         if estimation not in ESTIMATIONS:
             raise ValueError(f"estimation must be one of {', '.join(ESTIMATIONS)}, got {estimation!r}")
         orientations = self.cfg.orientations if orientations is None else orientations
-        if not (isinstance(orientations, int) and orientations >= 1):
+        if isinstance(orientations, bool) or not (isinstance(orientations, numbers.Integral)
+                                                  and orientations >= 1):
             raise ValueError(f"orientations must be a whole number >= 1 (1: one pass, as in the "
                              f"paper), got {orientations!r}")
+        orientations = int(orientations)
         timings = {"preprocess": 0.0, "network": 0.0}
         t0 = time.perf_counter()
         voxel_size = self.input_voxel_size(voxel_size)

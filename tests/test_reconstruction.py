@@ -194,3 +194,21 @@ def test_geotransformer_backend_runs_in_the_pipeline(tmp_path):
     loop = [e for e in registration["edges"] if e["kind"] == "loop_closure"]
     assert len(loop) == 1 and loop[0]["overlap"] is not None and loop[0]["reason"]
     assert (tmp_path / "out" / "scene" / "scene.glb").is_file()
+
+
+def test_geotransformer_cache_key_follows_the_weight_file(tmp_path):
+    """Pair results are cached per weight file content: re-exported weights (other inference
+    settings) or an updated bundled file give new keys, the same bytes the same key."""
+    from o3d_geotr.api import DEFAULT_WEIGHTS
+    from o3d_geotr.training.export import export_weights
+    from pipelines.reconstruction.backends import backend_settings
+    from pipelines.reconstruction.config import load_config
+    config = load_config(None, {})
+    bundled = backend_settings("geotransformer", config)
+    copy = tmp_path / "copy.pth"
+    shutil.copy(DEFAULT_WEIGHTS, copy)
+    other = export_weights(DEFAULT_WEIGHTS, tmp_path / "one_pass.pth", {"orientations": 1})
+    as_copy = backend_settings("geotransformer", {**config, "geotransformer_weights": str(copy)})
+    as_other = backend_settings("geotransformer", {**config, "geotransformer_weights": str(other)})
+    assert as_copy["weights_digest"] == bundled["weights_digest"]
+    assert as_other["weights_digest"] != bundled["weights_digest"]

@@ -7,24 +7,32 @@ learned one is `o3d_geotr.registration_geotransformer`. All return an Open3D
 from __future__ import annotations
 
 import functools
+from pathlib import Path
 from typing import Any, Mapping
 
 import open3d as o3d
 
 from o3d_geotr import baselines
+from o3d_geotr.api import DEFAULT_WEIGHTS
+
+from .pair_cache import digest_of
 
 RegistrationResult = o3d.pipelines.registration.RegistrationResult
 
 
 def backend_settings(backend: str, config: Mapping[str, Any]) -> dict[str, Any]:
-    """The settings that determine a back-end's answer (part of the pair-cache key)."""
+    """The settings that determine a back-end's answer (part of the pair-cache key); for
+    GeoTransformer the weight file's digest too, so updated weights or inference settings
+    (a new package version, a re-export) are never answered from the cache."""
     if backend == "fpfh-ransac":
         return {"voxel_size": config["voxel_size"], "seed": config["seed"],
                 "max_iteration": config["ransac_max_iteration"],
                 "confidence": config["ransac_confidence"]}
     if backend == "fgr":
         return {"voxel_size": config["voxel_size"], "seed": config["seed"]}
-    return {"weights": config["geotransformer_weights"], "seed": config["seed"]}
+    weights = config["geotransformer_weights"]
+    return {"weights": weights, "seed": config["seed"],
+            "weights_digest": digest_of(Path(weights) if weights else DEFAULT_WEIGHTS)}
 
 
 @functools.lru_cache(maxsize=2)
