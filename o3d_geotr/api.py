@@ -10,6 +10,7 @@ import numbers
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import open3d as o3d
@@ -62,6 +63,15 @@ class _Prepared:
     points: np.ndarray       # model-frame points fed to the network
     original: np.ndarray     # caller's finite points (caller units)
     kept: np.ndarray         # caller row index of each `original` row
+
+
+class _Pass(NamedTuple):
+    """One network pass, in model units, mapped back to the unmoved source."""
+    source_points: np.ndarray
+    target_points: np.ndarray
+    scores: np.ndarray
+    transformation: np.ndarray
+    counts: dict
 
 
 class GeoTransformerRegistration:
@@ -153,20 +163,20 @@ class GeoTransformerRegistration:
         timings["preprocess"] += time.perf_counter() - t0
         passes = [self._network_pass(src.points, ref.points, motion, timings)
                   for motion in motions_about_centroid(src.points, orientations - 1, seed)]
-        src_pts, ref_pts, scores, transform, counts = passes[0] if len(passes) == 1 else _best_pass(
-            passes, self.cfg.matching_radius)
+        best = passes[0] if len(passes) == 1 else _best_pass(passes, self.cfg.matching_radius)
         factor = 1.0 if scale is None else float(scale)
-        src_pts, ref_pts = src_pts / factor, ref_pts / factor
+        src_pts, ref_pts, scores = best.source_points / factor, best.target_points / factor, best.scores
+        transform = best.transformation
         transform[:3, 3] /= factor
         t0 = time.perf_counter()
         if estimation != "lgr" and len(scores) >= 3:
             transform = _estimate(src_pts, ref_pts, scores, estimation, self.cfg.lgr.acceptance_radius / factor, seed)
         timings["estimation"] = time.perf_counter() - t0
         return Correspondences(src_pts, ref_pts, scores, _nearest_rows(src, src_pts),
-                               _nearest_rows(ref, ref_pts), transform, timings, counts)
+                               _nearest_rows(ref, ref_pts), transform, timings, best.counts)
 
     def _network_pass(self, src_points: np.ndarray, ref_points: np.ndarray, motion: np.ndarray,
-                      timings: dict) -> tuple:
+                      timings: dict) -> _Pass:
         """One network pass on the source moved by `motion` (model units): correspondences
         and transform mapped back to the unmoved source, and the pass's point counts."""
         t0 = time.perf_counter()
@@ -184,8 +194,8 @@ class GeoTransformerRegistration:
         counts = {"source_points": len(src_points), "target_points": len(ref_points),
                   "source_superpoints": int(pyramid.lengths[-1][1]),
                   "target_superpoints": int(pyramid.lengths[-1][0])}
-        return (src_pts, out["ref_corr_points"].double().cpu().numpy(),
-                out["corr_scores"].double().cpu().numpy(), transform, counts)
+        return _Pass(src_pts, out["ref_corr_points"].double().cpu().numpy(),
+                     out["corr_scores"].double().cpu().numpy(), transform, counts)
 
     def register(self, source, target, voxel_size: float | str | None = MODEL_VOXEL,
                  max_correspondence_distance: float | None = None, **kwargs) -> reg.RegistrationResult:
@@ -198,12 +208,12 @@ class GeoTransformerRegistration:
         return evaluate(source, target, corr.transformation, max_correspondence_distance)
 
 
-def _best_pass(passes: list[tuple], radius: float) -> tuple:
+def _best_pass(passes: list[_Pass], radius: float) -> _Pass:
     """The pass whose transform maps most of all passes' correspondences within `radius`
     (the first on ties, so the unrotated pass wins when passes agree)."""
-    source = np.concatenate([p[0] for p in passes])
-    target = np.concatenate([p[1] for p in passes])
-    counts = pooled_inlier_counts([p[3] for p in passes], source, target, radius)
+    source = np.concatenate([p.source_points for p in passes])
+    target = np.concatenate([p.target_points for p in passes])
+    counts = pooled_inlier_counts([p.transformation for p in passes], source, target, radius)
     return passes[int(np.argmax(counts))]
 
 

@@ -16,8 +16,6 @@ def motions_about_centroid(points: np.ndarray, count: int, seed: int) -> list[np
     their centroid, uniform over rotations, seeded."""
     centroid = np.asarray(points, np.float64).mean(0)
     motions = [np.eye(4)]
-    if count <= 0:
-        return motions
     for rotation in Rotation.random(count, random_state=seed).as_matrix():
         motion = np.eye(4)
         motion[:3, :3] = rotation
