@@ -4,7 +4,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import open3d as o3d
 import pytest
+from scipy.spatial.transform import Rotation
 
 from pipelines.io_formats import read_camera_poses_log
 from pipelines.reconstruction.config import load_config
@@ -64,3 +66,48 @@ def test_transform_deviation_counts_translation_and_rotation():
 def test_negative_deviation_is_a_config_error():
     with pytest.raises(ValueError, match="odometry_icp_max_deviation"):
         load_config(None, {"odometry_icp_max_deviation": -1})
+
+
+def _plain_wall_sequence(folder: Path, frames: int = 2):
+    """`frames` identical views of a plain, uniformly grey wall 1.2 m ahead (PrimeSense
+    intrinsics): depth constrains only the distance to it and its two tilts."""
+    for name in ("color", "depth"):
+        (folder / name).mkdir()
+    color = np.full((480, 640, 3), 128, np.uint8)
+    depth = np.full((480, 640), 1200, np.uint16)
+    for index in range(frames):
+        o3d.io.write_image(str(folder / "color" / f"{index:06d}.png"), o3d.geometry.Image(color))
+        o3d.io.write_image(str(folder / "depth" / f"{index:06d}.png"), o3d.geometry.Image(depth))
+    return folder
+
+
+def test_plain_wall_slide_is_taken_from_the_initial_motion(tmp_path, monkeypatch):
+    """Odometry that slides 6 cm along a plain wall (and turns 3 degrees about its normal)
+    between two identical views comes back as the initial motion (identity) in those
+    directions; with the fallback off most of the slide survives the depth ICP check."""
+    config = load_config(None, {})
+    sequence = discover_rgbd_sequence(_plain_wall_sequence(tmp_path), config)
+    slid = np.identity(4)
+    slid[:3, :3] = Rotation.from_euler("z", 3, degrees=True).as_matrix()
+    slid[:3, 3] = [0.06, -0.02, 0.0]
+    for min_eigenvalue, degenerate in ((0.005, 1), (0.0, 0)):
+        odometry = CheckedOdometry(sequence, {**config,
+                                              "odometry_degenerate_eigenvalue": min_eigenvalue})
+        monkeypatch.setattr(odometry, "rgbd", lambda s, t, init: (True, slid, np.identity(6)))
+        success, transformation, _ = odometry(0, 1, np.identity(4))
+        assert success and odometry.degenerate == degenerate
+        error = transform_deviation(transformation, np.identity(4))
+        assert error < 0.002 if degenerate else error > 0.03
+
+
+def test_real_frames_are_not_degenerate():
+    """The real room frames constrain every direction: the fallback leaves them alone."""
+    odometry, poses = _setup()
+    for source in range(3):
+        odometry(source, source + 1, np.identity(4))
+    assert odometry.degenerate == 0
+
+
+def test_negative_degenerate_eigenvalue_is_a_config_error():
+    with pytest.raises(ValueError, match="odometry_degenerate_eigenvalue"):
+        load_config(None, {"odometry_degenerate_eigenvalue": -0.1})

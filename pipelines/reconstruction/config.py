@@ -25,6 +25,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "depth_diff_max": 0.07,           # odometry correspondence depth gap, metres
     "odometry_icp_max_deviation": 0.02,  # (new) depth ICP replaces RGB-D odometry that
                                       # disagrees with it by more (metres at 1 m); 0: off
+    "odometry_degenerate_eigenvalue": 0.005,  # (new) motion directions whose point-to-plane
+                                      # information per point (m^2) is lower are taken from
+                                      # the initial motion (plain walls); 0: off
     "frame_rate": 30.0,               # (new) Hz, for TUM timestamps (frame index / rate)
     # Stage 1: fragments
     "n_frames_per_fragment": 100,
@@ -96,9 +99,11 @@ def validate_config(config: Mapping[str, Any]) -> dict[str, Any]:
                              "ransac_max_iteration",
                              "preference_loop_closure_odometry",
                              "preference_loop_closure_registration"))
-    deviation = merged["odometry_icp_max_deviation"]
-    if isinstance(deviation, bool) or not isinstance(deviation, (int, float)) or deviation < 0:
-        raise ValueError("odometry_icp_max_deviation must be >= 0 (0 turns the depth ICP check off)")
+    for key, what in (("odometry_icp_max_deviation", "the depth ICP check"),
+                      ("odometry_degenerate_eigenvalue", "the degenerate-direction fallback")):
+        value = merged[key]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or value < 0:
+            raise ValueError(f"{key} must be >= 0 (0 turns {what} off), got {value!r}")
     for key in ("n_frames_per_fragment", "n_keyframes_per_n_frame", "block_count",
                 "ransac_max_iteration", "seed"):
         if isinstance(merged[key], bool) or not isinstance(merged[key], int):

@@ -1,7 +1,7 @@
 """Stage 1: fragments from an RGB-D sequence.
 
-Per fragment of `n_frames_per_fragment` frames: RGB-D odometry (checked by depth ICP, see
-`odometry.py`) between consecutive frames and between keyframes (every
+Per fragment of `n_frames_per_fragment` frames: RGB-D odometry (checked by depth ICP and
+for degenerate directions, see `odometry.py`) between consecutive frames and between keyframes (every
 `n_keyframes_per_n_frame`-th frame, initialised from the odometry
 chain), a fragment pose graph optimised with line processes, and TSDF fusion of its frames
 (VoxelBlockGrid) into a coloured point cloud in the frame of its first camera.
@@ -64,6 +64,7 @@ def make_fragment_pose_graph(sequence: RGBDSequence, frames: range,
                                                           information, uncertain=True))
     stats = {"frames": len(frames), "odometry_failures": failures,
              "odometry_replaced_by_icp": rgbd_odometry.replaced,
+             "odometry_degenerate": rgbd_odometry.degenerate,
              "keyframe_loop_closures": count_loop_closures(pose_graph)}
     return pose_graph, stats
 

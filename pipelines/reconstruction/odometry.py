@@ -8,6 +8,9 @@ clouds, started from the odometry estimate, is within ~0.6 cm there (2 cm voxels
 result is refined by that ICP; where the two disagree by more than
 `odometry_icp_max_deviation` the ICP result (and its geometric information matrix) replaces
 it, else the odometry result is kept (it is the better one when both agree: it also uses colour).
+Last, in motion directions the depth geometry does not constrain (point-to-plane information
+per correspondence below `odometry_degenerate_eigenvalue`, see `degeneracy.py`), the result is
+replaced by the initial motion: a plain wall otherwise lets both estimates slide.
 """
 from __future__ import annotations
 
@@ -17,6 +20,7 @@ import numpy as np
 import open3d as o3d
 
 from ..evaluation.pairs import rotation_error_degrees, translation_error
+from .degeneracy import keep_initial_in_weak_directions, point_to_plane_information, weak_directions
 from .inputs import RGBDSequence, read_frame
 from .numerics import quantize_information, quantize_transform
 
@@ -66,6 +70,7 @@ class CheckedOdometry:
         self.sequence, self.config = sequence, config
         self._clouds: dict[int, o3d.geometry.PointCloud] = {}
         self.replaced = 0    # results where depth ICP replaced the RGB-D odometry
+        self.degenerate = 0  # results with motion directions taken from the initial motion
 
     def _cloud(self, index: int) -> o3d.geometry.PointCloud:
         if index not in self._clouds:
@@ -90,10 +95,21 @@ class CheckedOdometry:
         """Checked odometry (success, source -> target, information), quantised for
         reproducible files."""
         success, transformation, information = self.rgbd(source, target, init)
+        if success:          # failures stay failures (the caller's rule)
+            transformation, information = self._checked(source, target, init, transformation,
+                                                        information)
+        return success, quantize_transform(transformation), quantize_information(information)
+
+    def _checked(self, source: int, target: int, init: np.ndarray, transformation: np.ndarray,
+                 information: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The depth ICP check, then the degenerate-direction fallback to `init`."""
         max_deviation = self.config["odometry_icp_max_deviation"]
-        if success and max_deviation > 0:     # failures stay failures (the caller's rule)
-            src, tgt = self._cloud(source), self._cloud(target)
-            distance = ICP_DISTANCE_VOXELS * CHECK_VOXEL
+        min_eigenvalue = self.config["odometry_degenerate_eigenvalue"]
+        if max_deviation == 0 and min_eigenvalue == 0:
+            return transformation, information
+        src, tgt = self._cloud(source), self._cloud(target)
+        distance = ICP_DISTANCE_VOXELS * CHECK_VOXEL
+        if max_deviation > 0:
             result = reg.registration_icp(src, tgt, distance, transformation,
                                           reg.TransformationEstimationPointToPlane(),
                                           reg.ICPConvergenceCriteria(max_iteration=ICP_ITERATIONS))
@@ -103,4 +119,10 @@ class CheckedOdometry:
                 information = np.asarray(reg.get_information_matrix_from_point_clouds(
                     src, tgt, distance, refined))
                 self.replaced += 1
-        return success, quantize_transform(transformation), quantize_information(information)
+        if min_eigenvalue > 0:
+            weak = weak_directions(point_to_plane_information(src, tgt, transformation, distance),
+                                   min_eigenvalue)
+            if weak.shape[1]:
+                transformation = keep_initial_in_weak_directions(transformation, init, weak)
+                self.degenerate += 1
+        return transformation, information

@@ -47,6 +47,7 @@ STAGE_VERSIONS = {"registration": 3}
 # The config keys each stage's result depends on (its resume key hashes them).
 STAGE_SETTINGS = {
     "fragments": ("depth_scale", "depth_min", "depth_max", "depth_diff_max",
+                  "odometry_icp_max_deviation", "odometry_degenerate_eigenvalue",
                   "n_frames_per_fragment", "n_keyframes_per_n_frame", "tsdf_cubic_size",
                   "sdf_trunc", "block_count", "preference_loop_closure_odometry",
                   "edge_prune_threshold"),
@@ -143,7 +144,8 @@ def make_fragments(run: _Run) -> dict[str, Any]:
             stats.append(done)
     return {"fragments": len(ranges), "frames": len(sequence),
             "odometry_failures": sum(s["odometry_failures"] for s in stats),
-            "odometry_replaced_by_icp": sum(s.get("odometry_replaced_by_icp", 0) for s in stats),
+            "odometry_replaced_by_icp": sum(s["odometry_replaced_by_icp"] for s in stats),
+            "odometry_degenerate": sum(s["odometry_degenerate"] for s in stats),
             "keyframe_loop_closures": sum(s["keyframe_loop_closures"] for s in stats),
             "keyframe_loop_closures_kept": sum(s["keyframe_loop_closures_kept"] for s in stats),
             "fragment_points": [s["points"] for s in stats]}

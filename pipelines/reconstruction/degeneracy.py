@@ -1,0 +1,55 @@
+"""Degenerate odometry: motion directions that the depth geometry does not constrain.
+
+A view of one plain wall constrains only 3 of the 6 motion directions (the distance to the
+wall and the two tilts); sliding along it or turning about its normal leaves every depth
+residual unchanged. RGB-D odometry there drifts 4-9 cm per frame for ~1 cm of true motion
+(measured on the synthetic generator's held-out sequences, where it bent whole fragments).
+The fix (Zhang, Kaess & Singh 2016, "On degeneracy of optimization-based state estimation
+problems": solution remapping) keeps the estimate in the well-constrained directions and
+takes the initial motion in the others. The constraint strength of each direction is an
+eigenvalue of the point-to-plane information matrix per correspondence: J = [q x n, n] for
+target point q with normal n, in metres^2 (rotations in radians, lever arm in metres).
+"""
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+
+def point_to_plane_information(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
+                               transformation: np.ndarray, max_distance: float) -> np.ndarray:
+    """6x6 point-to-plane information (rotation first, then translation) of `source` moved by
+    `transformation` against `target` (with normals), averaged over the correspondences
+    within `max_distance`; zeros when there are none."""
+    moved = np.asarray(source.points) @ transformation[:3, :3].T + transformation[:3, 3]
+    target_points = np.asarray(target.points)
+    distance, index = cKDTree(target_points).query(moved, distance_upper_bound=max_distance)
+    matched = np.isfinite(distance)
+    if not matched.any():
+        return np.zeros((6, 6))
+    normals = np.asarray(target.normals)[index[matched]]
+    jacobian = np.hstack([np.cross(target_points[index[matched]], normals), normals])
+    return jacobian.T @ jacobian / matched.sum()
+
+
+def weak_directions(information: np.ndarray, min_eigenvalue: float) -> np.ndarray:
+    """Orthonormal columns spanning the motion directions with information below
+    `min_eigenvalue` (6 x k, k = 0 when all are constrained)."""
+    eigenvalues, eigenvectors = np.linalg.eigh(information)
+    return eigenvectors[:, eigenvalues < min_eigenvalue]
+
+
+def keep_initial_in_weak_directions(transformation: np.ndarray, initial: np.ndarray,
+                                    weak: np.ndarray) -> np.ndarray:
+    """`transformation` with its motion relative to `initial` (left increment: rotation
+    vector, translation) projected off the `weak` directions, so there it equals `initial`."""
+    rotation = transformation[:3, :3] @ initial[:3, :3].T
+    increment = np.concatenate([Rotation.from_matrix(rotation).as_rotvec(),
+                                transformation[:3, 3] - rotation @ initial[:3, 3]])
+    increment -= weak @ (weak.T @ increment)
+    result = np.identity(4)
+    result[:3, :3] = Rotation.from_rotvec(increment[:3]).as_matrix()
+    result[:3, 3] = increment[3:]
+    return result @ initial
