@@ -84,7 +84,8 @@ def _plain_wall_sequence(folder: Path, frames: int = 2):
 def test_plain_wall_slide_is_taken_from_the_initial_motion(tmp_path, monkeypatch):
     """Odometry that slides 6 cm along a plain wall (and turns 3 degrees about its normal)
     between two identical views comes back as the initial motion (identity) in those
-    directions; with the fallback off most of the slide survives the depth ICP check."""
+    directions, and as a loop closure (no motion prior) it is a failure; with the fallback
+    off most of the slide survives the depth ICP check."""
     config = load_config(None, {})
     sequence = discover_rgbd_sequence(_plain_wall_sequence(tmp_path), config)
     slid = np.identity(4)
@@ -98,6 +99,9 @@ def test_plain_wall_slide_is_taken_from_the_initial_motion(tmp_path, monkeypatch
         assert success and odometry.degenerate == degenerate
         error = transform_deviation(transformation, np.identity(4))
         assert error < 0.002 if degenerate else error > 0.03
+        # as a loop closure (init from a chain, not a motion prior) it cannot be verified
+        success, _, _ = odometry(0, 1, np.identity(4), init_is_prior=False)
+        assert success is (not degenerate) and odometry.degenerate_rejected == degenerate
 
 
 def test_real_frames_are_not_degenerate():

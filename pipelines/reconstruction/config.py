@@ -26,8 +26,11 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "odometry_icp_max_deviation": 0.02,  # (new) depth ICP replaces RGB-D odometry that
                                       # disagrees with it by more (metres at 1 m); 0: off
     "odometry_degenerate_eigenvalue": 0.005,  # (new) motion directions whose point-to-plane
-                                      # information per point (m^2) is lower are taken from
-                                      # the initial motion (plain walls); 0: off
+                                      # information per point is lower (mean squared residual
+                                      # per metre / radian of motion) are taken from the
+                                      # initial motion between consecutive frames; keyframe
+                                      # loop closures with such directions are dropped
+                                      # (plain walls); 0: off
     "frame_rate": 30.0,               # (new) Hz, for TUM timestamps (frame index / rate)
     # Stage 1: fragments
     "n_frames_per_fragment": 100,

@@ -7,8 +7,9 @@ residual unchanged. RGB-D odometry there drifts 4-9 cm per frame for ~1 cm of tr
 The fix (Zhang, Kaess & Singh 2016, "On degeneracy of optimization-based state estimation
 problems": solution remapping) keeps the estimate in the well-constrained directions and
 takes the initial motion in the others. The constraint strength of each direction is an
-eigenvalue of the point-to-plane information matrix per correspondence: J = [q x n, n] for
-target point q with normal n, in metres^2 (rotations in radians, lever arm in metres).
+eigenvalue of the point-to-plane information matrix per correspondence, J = [q x n, n] for
+target point q with normal n: the mean squared residual (m^2) a unit motion along that
+direction causes (a metre of translation; a radian of rotation, lever arms in metres).
 """
 from __future__ import annotations
 

@@ -58,13 +58,15 @@ def make_fragment_pose_graph(sequence: RGBDSequence, frames: range,
                 continue
             init = (np.linalg.inv(pose_graph.nodes[target].pose)
                     @ pose_graph.nodes[source].pose)
-            success, transformation, information = rgbd_odometry(frames[source], frames[target], init)
+            success, transformation, information = rgbd_odometry(frames[source], frames[target], init,
+                                                                 init_is_prior=False)
             if success:
                 pose_graph.edges.append(reg.PoseGraphEdge(source, target, transformation,
                                                           information, uncertain=True))
     stats = {"frames": len(frames), "odometry_failures": failures,
              "odometry_replaced_by_icp": rgbd_odometry.replaced,
              "odometry_degenerate": rgbd_odometry.degenerate,
+             "keyframe_loop_closures_degenerate": rgbd_odometry.degenerate_rejected,
              "keyframe_loop_closures": count_loop_closures(pose_graph)}
     return pose_graph, stats
 

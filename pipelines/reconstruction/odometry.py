@@ -9,8 +9,10 @@ result is refined by that ICP; where the two disagree by more than
 `odometry_icp_max_deviation` the ICP result (and its geometric information matrix) replaces
 it, else the odometry result is kept (it is the better one when both agree: it also uses colour).
 Last, in motion directions the depth geometry does not constrain (point-to-plane information
-per correspondence below `odometry_degenerate_eigenvalue`, see `degeneracy.py`), the result is
-replaced by the initial motion: a plain wall otherwise lets both estimates slide.
+per correspondence below `odometry_degenerate_eigenvalue`, see `degeneracy.py`), a plain wall
+lets both estimates slide: between consecutive frames the result takes the initial motion
+there; a keyframe loop closure (started from the odometry chain, no motion prior) is dropped,
+since a slid one that the line process cannot tell from a true one pulls the whole fragment.
 """
 from __future__ import annotations
 
@@ -71,6 +73,7 @@ class CheckedOdometry:
         self._clouds: dict[int, o3d.geometry.PointCloud] = {}
         self.replaced = 0    # results where depth ICP replaced the RGB-D odometry
         self.degenerate = 0  # results with motion directions taken from the initial motion
+        self.degenerate_rejected = 0  # degenerate results without a motion prior: failures
 
     def _cloud(self, index: int) -> o3d.geometry.PointCloud:
         if index not in self._clouds:
@@ -90,39 +93,50 @@ class CheckedOdometry:
             self.sequence.intrinsic, init, odometry.RGBDOdometryJacobianFromHybridTerm(), option)
         return bool(success), np.asarray(transformation), np.asarray(information)
 
-    def __call__(self, source: int, target: int, init: np.ndarray
+    def __call__(self, source: int, target: int, init: np.ndarray, init_is_prior: bool = True
                  ) -> tuple[bool, np.ndarray, np.ndarray]:
         """Checked odometry (success, source -> target, information), quantised for
-        reproducible files."""
+        reproducible files. `init_is_prior`: `init` is a motion prior, taken in degenerate
+        directions; else (a loop closure started from a drifting chain) a degenerate result
+        cannot be verified and is a failure."""
         success, transformation, information = self.rgbd(source, target, init)
         if success:          # failures stay failures (the caller's rule)
-            transformation, information = self._checked(source, target, init, transformation,
-                                                        information)
+            transformation, information = self._icp_checked(source, target, transformation,
+                                                            information)
+            weak = self._weak_directions(source, target, transformation)
+            if weak.shape[1] and init_is_prior:
+                transformation = keep_initial_in_weak_directions(transformation, init, weak)
+                self.degenerate += 1
+            elif weak.shape[1]:
+                success = False
+                self.degenerate_rejected += 1
         return success, quantize_transform(transformation), quantize_information(information)
 
-    def _checked(self, source: int, target: int, init: np.ndarray, transformation: np.ndarray,
-                 information: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The depth ICP check, then the degenerate-direction fallback to `init`."""
+    def _icp_checked(self, source: int, target: int, transformation: np.ndarray,
+                     information: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The depth ICP result and its information where it disagrees with odometry."""
         max_deviation = self.config["odometry_icp_max_deviation"]
-        min_eigenvalue = self.config["odometry_degenerate_eigenvalue"]
-        if max_deviation == 0 and min_eigenvalue == 0:
+        if max_deviation == 0:
             return transformation, information
         src, tgt = self._cloud(source), self._cloud(target)
         distance = ICP_DISTANCE_VOXELS * CHECK_VOXEL
-        if max_deviation > 0:
-            result = reg.registration_icp(src, tgt, distance, transformation,
-                                          reg.TransformationEstimationPointToPlane(),
-                                          reg.ICPConvergenceCriteria(max_iteration=ICP_ITERATIONS))
-            refined = np.asarray(result.transformation)
-            if result.fitness > 0 and transform_deviation(refined, transformation) > max_deviation:
-                transformation = refined
-                information = np.asarray(reg.get_information_matrix_from_point_clouds(
-                    src, tgt, distance, refined))
-                self.replaced += 1
-        if min_eigenvalue > 0:
-            weak = weak_directions(point_to_plane_information(src, tgt, transformation, distance),
-                                   min_eigenvalue)
-            if weak.shape[1]:
-                transformation = keep_initial_in_weak_directions(transformation, init, weak)
-                self.degenerate += 1
+        result = reg.registration_icp(src, tgt, distance, transformation,
+                                      reg.TransformationEstimationPointToPlane(),
+                                      reg.ICPConvergenceCriteria(max_iteration=ICP_ITERATIONS))
+        refined = np.asarray(result.transformation)
+        if result.fitness > 0 and transform_deviation(refined, transformation) > max_deviation:
+            self.replaced += 1
+            return refined, np.asarray(reg.get_information_matrix_from_point_clouds(
+                src, tgt, distance, refined))
         return transformation, information
+
+    def _weak_directions(self, source: int, target: int, transformation: np.ndarray
+                         ) -> np.ndarray:
+        """Motion directions the depth clouds do not constrain at `transformation` (6 x k)."""
+        min_eigenvalue = self.config["odometry_degenerate_eigenvalue"]
+        if min_eigenvalue == 0:
+            return np.zeros((6, 0))
+        information = point_to_plane_information(self._cloud(source), self._cloud(target),
+                                                 transformation,
+                                                 ICP_DISTANCE_VOXELS * CHECK_VOXEL)
+        return weak_directions(information, min_eigenvalue)

@@ -146,6 +146,8 @@ def make_fragments(run: _Run) -> dict[str, Any]:
             "odometry_failures": sum(s["odometry_failures"] for s in stats),
             "odometry_replaced_by_icp": sum(s["odometry_replaced_by_icp"] for s in stats),
             "odometry_degenerate": sum(s["odometry_degenerate"] for s in stats),
+            "keyframe_loop_closures_degenerate": sum(s["keyframe_loop_closures_degenerate"]
+                                                     for s in stats),
             "keyframe_loop_closures": sum(s["keyframe_loop_closures"] for s in stats),
             "keyframe_loop_closures_kept": sum(s["keyframe_loop_closures_kept"] for s in stats),
             "fragment_points": [s["points"] for s in stats]}
