@@ -5,8 +5,10 @@ On held-out synthetic sequences (generated here with `pipelines.synthetic`, seed
 a ground-truth trajectory, default `trajectory.log`), every back-end runs the same pipeline
 in the same process; stage 1 (fragments) is made once per sequence and shared, so the
 back-ends see identical fragments. Prints ATE (m) per sequence and back-end, wall time per
-stage (median of --repeats runs), loop closures kept / rejected / pruned, and whether
-geotransformer beat both classical back-ends. Back-ends that cannot run here (e.g.
+stage (median of --repeats runs), loop closures kept / rejected / pruned, how many of the
+loop closures that survived the first optimisation are wrong against the ground truth
+(relative pose off by more than WRONG_LOOP_CLOSURE m at 1 m), and whether geotransformer
+beat both classical back-ends. Back-ends that cannot run here (e.g.
 geotransformer without weights) are reported as unavailable, not skipped silently.
 Rerunning with the same --work resumes (each run folder is a resumable reconstruction);
 use a new --work for fresh timings.
@@ -25,15 +27,22 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipelines import reconstruct  # noqa: E402
 from pipelines.evaluation import evaluate_trajectory_files  # noqa: E402
+from pipelines.io_formats import read_camera_poses_log  # noqa: E402
+from pipelines.reconstruction.geometry_files import read_pose_graph  # noqa: E402
+from pipelines.reconstruction.odometry import transform_deviation  # noqa: E402
+from pipelines.reconstruction.pipeline import GLOBAL_POSE_GRAPH_OPTIMIZED  # noqa: E402
 from pipelines.reconstruction.backends import check_backend  # noqa: E402
 from pipelines.reconstruction.config import BACKENDS, load_config  # noqa: E402
 from pipelines.reconstruction.state import STATE_FOLDER  # noqa: E402
 
 STAGES = ("fragments", "registration", "optimization", "refinement", "scene")
+WRONG_LOOP_CLOSURE = 0.1   # metres at 1 m (translation + rotation angle), see transform_deviation
 
 
 def make_sequences(work: Path, count: int, frames: int, seed: int,
@@ -60,6 +69,21 @@ def share_fragments(done: Path, fresh: Path) -> None:
         shutil.copy(record, fresh / STATE_FOLDER / record.name)
 
 
+def wrong_loop_closures(out: Path, gt: Path, fragments: list[int],
+                        frames_per_fragment: int) -> int:
+    """Loop closures kept by the first optimisation whose relative pose is off the ground
+    truth by more than WRONG_LOOP_CLOSURE (a fragment's frame is its first camera's)."""
+    camera_to_world = read_camera_poses_log(gt)
+    first_camera = [camera_to_world[f * frames_per_fragment] for f in fragments]
+    wrong = 0
+    for edge in read_pose_graph(out / GLOBAL_POSE_GRAPH_OPTIMIZED).edges:
+        s, t = edge.source_node_id, edge.target_node_id
+        if edge.uncertain:
+            truth = np.linalg.inv(first_camera[t]) @ first_camera[s]
+            wrong += transform_deviation(np.asarray(edge.transformation), truth) > WRONG_LOOP_CLOSURE
+    return wrong
+
+
 def run_backend(sequence: Path, gt: Path, backend: str, config: dict, work: Path,
                 repeats: int) -> dict:
     """Reconstruct `sequence` `repeats` times with `backend`; ATE and median stage times."""
@@ -82,20 +106,25 @@ def run_backend(sequence: Path, gt: Path, backend: str, config: dict, work: Path
     ate = evaluate_trajectory_files(out / "scene" / "trajectory.log", gt,
                                     config.get("frame_rate", 30.0))
     registration = report["stages"]["registration"]
+    wrong = (wrong_loop_closures(out, gt, registration["fragments_in_graph"],
+                                 config["n_frames_per_fragment"])
+             if report["input_kind"] == "rgbd" else None)
     return {"ate_rmse": ate.ate_rmse, "ate_max": ate.summary["max"],
             "frames": ate.summary["frames"],
             "seconds": {k: statistics.median(v) for k, v in timings.items() if v},
             "loop_closures_kept": registration["loop_closures_kept"],
             "loop_closures_rejected": registration["loop_closures_rejected"],
+            "loop_closures_wrong_after_optimization": wrong,
             "loop_closures_pruned": report["stages"]["optimization"]["loop_closures_pruned"]
             + report["stages"]["refinement"]["loop_closures_pruned"]}
 
 
 def markdown(results: dict) -> str:
-    """Rows: sequence x back-end; ATE, stage times (s), loop closures kept/rejected/pruned."""
+    """Rows: sequence x back-end; ATE, stage times (s), loop closures kept/rejected/pruned
+    and wrong after the first optimisation."""
     lines = ["| sequence | back-end | frames | ATE RMSE (m) | ATE max (m) | "
-             + " | ".join(f"{s} (s)" for s in STAGES) + " | loops kept/rej/pruned |",
-             "|" + "---|" * (7 + len(STAGES))]
+             + " | ".join(f"{s} (s)" for s in STAGES) + " | loops kept/rej/pruned | wrong |",
+             "|" + "---|" * (8 + len(STAGES))]
     for sequence, rows in results.items():
         for backend, row in rows.items():
             if "unavailable" in row:
@@ -103,9 +132,11 @@ def markdown(results: dict) -> str:
                              f"{row['unavailable']} |" + " |" * (2 + len(STAGES)))
                 continue
             times = " | ".join(f"{row['seconds'].get(s, 0.0):.1f}" for s in STAGES)
+            wrong = row["loop_closures_wrong_after_optimization"]
             lines.append(f"| {sequence} | {backend} | {row['frames']} | {row['ate_rmse']:.4f} | "
                          f"{row['ate_max']:.4f} | {times} | {row['loop_closures_kept']}/"
-                         f"{row['loop_closures_rejected']}/{row['loop_closures_pruned']} |")
+                         f"{row['loop_closures_rejected']}/{row['loop_closures_pruned']} | "
+                         f"{'-' if wrong is None else wrong} |")
     return "\n".join(lines)
 
 
