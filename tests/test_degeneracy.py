@@ -70,3 +70,13 @@ def test_projection_keeps_the_estimate_or_the_initial_motion():
     x[3] = 1.0
     np.testing.assert_allclose(keep_initial_in_weak_directions(estimate, initial, x)[:3, 3],
                                [0.0, 0.2, 0.1], atol=1e-12)
+
+
+def test_a_single_weak_direction_is_not_degenerate():
+    """Two perpendicular walls (a corridor-like edge) leave only the slide along their common
+    line weak; colour usually pins that down, so the view does not count as degenerate."""
+    rng = np.random.default_rng(3)
+    edge = _cloud(*map(np.vstack, zip(*(_plane(rng, axis, 1.0) for axis in (0, 2)))))
+    information = point_to_plane_information(edge, edge, np.identity(4), 0.05)
+    assert (np.linalg.eigvalsh(information) < 0.005).sum() == 1
+    assert weak_directions(information, 0.005).shape == (6, 0)

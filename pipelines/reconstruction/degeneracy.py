@@ -18,6 +18,14 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+# A view counts as degenerate when at least this many directions are weak: a plain wall
+# leaves 2-3. A single weak direction is common where colour still pins the motion down
+# (held-out synthetic scans: such odometry results were within 1-18 mm, such keyframe loop
+# closures of the demo scan within 2.4 cm on average, and dropping them bent its last
+# fragment by 8 cm), while with 2 or more weak directions odometry was off by 2.4-6.6 cm on
+# average and loop closures by 0.2-2 m.
+MIN_WEAK_DIRECTIONS = 2
+
 
 def point_to_plane_information(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
                                transformation: np.ndarray, max_distance: float) -> np.ndarray:
@@ -37,9 +45,10 @@ def point_to_plane_information(source: o3d.geometry.PointCloud, target: o3d.geom
 
 def weak_directions(information: np.ndarray, min_eigenvalue: float) -> np.ndarray:
     """Orthonormal columns spanning the motion directions with information below
-    `min_eigenvalue` (6 x k, k = 0 when all are constrained)."""
+    `min_eigenvalue` (6 x k); k = 0 when fewer than MIN_WEAK_DIRECTIONS are (not degenerate)."""
     eigenvalues, eigenvectors = np.linalg.eigh(information)
-    return eigenvectors[:, eigenvalues < min_eigenvalue]
+    weak = eigenvectors[:, eigenvalues < min_eigenvalue]
+    return weak if weak.shape[1] >= MIN_WEAK_DIRECTIONS else weak[:, :0]
 
 
 def keep_initial_in_weak_directions(transformation: np.ndarray, initial: np.ndarray,
