@@ -377,6 +377,9 @@ def test_weight_average_resumes_exactly_validates_and_is_exported(synth_data, tm
 
 
 def test_stop_signal_checkpoints_and_resumes(synth_data, tmp_path):
+    """SIGINT mid-run checkpoints and stops; the caller's SIGINT handler is restored (the
+    default one, or SIG_IGN where the suite runs as a background job)."""
+    handler_before = signal.getsignal(signal.SIGINT)
     trainer = _trainer(synth_data, tmp_path / "run", steps=1000)
     trainer.start()
     timer = threading.Timer(3.0, os.kill, (os.getpid(), signal.SIGINT))
@@ -389,7 +392,7 @@ def test_stop_signal_checkpoints_and_resumes(synth_data, tmp_path):
     again = _trainer(synth_data, tmp_path / "run", steps=1000)
     again.resume()
     assert again.step == result.step
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert signal.getsignal(signal.SIGINT) is handler_before
 
 
 def test_cli_trains_validates_and_resumes(synth_data, tmp_path):
