@@ -2,8 +2,9 @@
 
 A view of one plain wall constrains only 3 of the 6 motion directions (the distance to the
 wall and the two tilts); sliding along it or turning about its normal leaves every depth
-residual unchanged. RGB-D odometry there drifts 4-9 cm per frame for ~1 cm of true motion
-(measured on the synthetic generator's held-out sequences, where it bent whole fragments).
+residual unchanged. RGB-D odometry there was off by 2-9 cm per frame (true motion: ~2.5 cm
+per frame; measured on the synthetic generator's held-out sequences, where it bent whole
+fragments by up to 0.65 m).
 The fix (Zhang, Kaess & Singh 2016, "On degeneracy of optimization-based state estimation
 problems": solution remapping) keeps the estimate in the well-constrained directions and
 takes the initial motion in the others. The constraint strength of each direction is an
