@@ -80,7 +80,8 @@ def wrong_loop_closures(out: Path, gt: Path, fragments: list[int],
         s, t = edge.source_node_id, edge.target_node_id
         if edge.uncertain:
             truth = np.linalg.inv(first_camera[t]) @ first_camera[s]
-            wrong += transform_deviation(np.asarray(edge.transformation), truth) > WRONG_LOOP_CLOSURE
+            wrong += int(transform_deviation(np.asarray(edge.transformation), truth)
+                         > WRONG_LOOP_CLOSURE)
     return wrong
 
 
@@ -116,14 +117,16 @@ def run_backend(sequence: Path, gt: Path, backend: str, config: dict, work: Path
             "loop_closures_rejected": registration["loop_closures_rejected"],
             "loop_closures_wrong_after_optimization": wrong,
             "loop_closures_pruned": report["stages"]["optimization"]["loop_closures_pruned"]
-            + report["stages"]["refinement"]["loop_closures_pruned"]}
+            + report["stages"]["refinement"]["loop_closures_pruned"],
+            "loop_closures_discovered": len(report["stages"]["refinement"]
+                                            ["loop_closures_discovered"])}
 
 
 def markdown(results: dict) -> str:
-    """Rows: sequence x back-end; ATE, stage times (s), loop closures kept/rejected/pruned
-    and wrong after the first optimisation."""
+    """Rows: sequence x back-end; ATE, stage times (s), loop closures kept/rejected/pruned/
+    discovered in refinement and wrong after the first optimisation."""
     lines = ["| sequence | back-end | frames | ATE RMSE (m) | ATE max (m) | "
-             + " | ".join(f"{s} (s)" for s in STAGES) + " | loops kept/rej/pruned | wrong |",
+             + " | ".join(f"{s} (s)" for s in STAGES) + " | loops kept/rej/pruned/found | wrong |",
              "|" + "---|" * (8 + len(STAGES))]
     for sequence, rows in results.items():
         for backend, row in rows.items():
@@ -135,7 +138,8 @@ def markdown(results: dict) -> str:
             wrong = row["loop_closures_wrong_after_optimization"]
             lines.append(f"| {sequence} | {backend} | {row['frames']} | {row['ate_rmse']:.4f} | "
                          f"{row['ate_max']:.4f} | {times} | {row['loop_closures_kept']}/"
-                         f"{row['loop_closures_rejected']}/{row['loop_closures_pruned']} | "
+                         f"{row['loop_closures_rejected']}/{row['loop_closures_pruned']}/"
+                         f"{row['loop_closures_discovered']} | "
                          f"{'-' if wrong is None else wrong} |")
     return "\n".join(lines)
 

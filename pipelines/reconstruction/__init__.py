@@ -7,8 +7,9 @@ CLI: `o3d-geotr reconstruct [INPUT] [--out DIR] [--config config.json] [--backen
 
 Stages (each a function here): `make_fragment` (RGB-D odometry, fragment pose graph, TSDF),
 `register_fragments` (odometry edges + back-end loop closures, weak-edge rule),
-`optimize_pose_graph` (LM + line processes), `refine_pose_graph` (multi-scale ICP), second
-optimisation, `integrate_scene` / `merge_fragments`.
+`optimize_pose_graph` (LM + line processes), `discover_loop_closures` (pairs the optimised
+poses overlap), `refine_pose_graph` (multi-scale ICP), second optimisation,
+`integrate_scene` / `merge_fragments`.
 
 Out folder:
     fragments/fragment_NNN.{json,ply}, fragment_optimized_NNN.json   (RGB-D input only)
@@ -27,10 +28,10 @@ from .fragments import make_fragment, make_fragment_pose_graph
 from .inputs import discover_input
 from .optimization import optimize_pose_graph
 from .pipeline import reconstruct
-from .refinement import refine_pose_graph
+from .refinement import discover_loop_closures, refine_pose_graph
 from .registration import register_fragments
 from .scene import integrate_scene, merge_fragments
 
 __all__ = ["DEFAULT_CONFIG", "load_config", "discover_input", "make_fragment",
            "make_fragment_pose_graph", "register_fragments", "optimize_pose_graph",
-           "refine_pose_graph", "integrate_scene", "merge_fragments", "reconstruct"]
+           "discover_loop_closures", "refine_pose_graph", "integrate_scene", "merge_fragments", "reconstruct"]

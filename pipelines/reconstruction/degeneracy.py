@@ -16,8 +16,9 @@ from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
+
+from .information import point_to_plane_hessian
 
 # A view counts as degenerate when at least this many directions are weak: a plain wall
 # leaves 2-3. A single weak direction is common where colour still pins the motion down
@@ -33,15 +34,8 @@ def point_to_plane_information(source: o3d.geometry.PointCloud, target: o3d.geom
     """6x6 point-to-plane information (rotation first, then translation) of `source` moved by
     `transformation` against `target` (with normals), averaged over the correspondences
     within `max_distance`; zeros when there are none."""
-    moved = np.asarray(source.points) @ transformation[:3, :3].T + transformation[:3, 3]
-    target_points = np.asarray(target.points)
-    distance, index = cKDTree(target_points).query(moved, distance_upper_bound=max_distance)
-    matched = np.isfinite(distance)
-    if not matched.any():
-        return np.zeros((6, 6))
-    normals = np.asarray(target.normals)[index[matched]]
-    jacobian = np.hstack([np.cross(target_points[index[matched]], normals), normals])
-    return jacobian.T @ jacobian / matched.sum()
+    hessian, matched = point_to_plane_hessian(source, target, transformation, max_distance)
+    return hessian / max(matched, 1)
 
 
 def weak_directions(information: np.ndarray, min_eigenvalue: float) -> np.ndarray:

@@ -1,9 +1,11 @@
-"""Multi-scale ICP (coloured where both clouds have colour) and its information matrix."""
+"""Multi-scale ICP (coloured where both clouds have colour) and its information matrix
+(point-to-plane, `information.py`)."""
 from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
 
+from .information import edge_information
 from .numerics import quantize_information, quantize_transform
 
 reg = o3d.pipelines.registration
@@ -59,6 +61,5 @@ def multiscale_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCl
                                                                    -before.inlier_rmse)
     if kept_initial:
         transformation = init
-    information = reg.get_information_matrix_from_point_clouds(src, tgt, distance,
-                                                                transformation)
+    information, _ = edge_information(src, tgt, transformation, distance)
     return quantize_transform(transformation), quantize_information(information), kept_initial

@@ -58,15 +58,19 @@ class PairCache:
             record = json.loads(path.read_text())
         except (FileNotFoundError, json.JSONDecodeError):
             return None
-        record["transformation"] = np.array(record["transformation"])
-        record["information"] = np.array(record["information"])
-        return record
+        return _with_arrays(record)
 
-    def put(self, key: str, transformation: np.ndarray, information: np.ndarray,
+    def put(self, key: str, transformation: np.ndarray, information: np.ndarray | None = None,
             **fields: Any) -> dict[str, Any]:
         """Store a result (atomically) and return it as `get` would."""
-        record = {"transformation": np.asarray(transformation).tolist(),
-                  "information": np.asarray(information).tolist(), **fields}
+        record = {"transformation": np.asarray(transformation).tolist(), **fields}
+        if information is not None:
+            record["information"] = np.asarray(information).tolist()
         write_json_atomic(self.folder / f"{key}.json", record)
-        return {**fields, "transformation": np.array(record["transformation"]),
-                "information": np.array(record["information"])}
+        return _with_arrays(record)
+
+
+def _with_arrays(record: dict[str, Any]) -> dict[str, Any]:
+    """`record` with its matrices as numpy arrays (JSON holds them as nested lists)."""
+    return {name: np.array(value) if name in ("transformation", "information") else value
+            for name, value in record.items()}

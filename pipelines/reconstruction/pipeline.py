@@ -3,7 +3,8 @@
 1. fragments     (RGB-D input only) odometry, fragment pose graphs, TSDF fragments
 2. registration  odometry edges + loop closures by the back-end, weak edges rejected
 3. optimization  global LM optimisation with line processes
-4. refinement    multi-scale (coloured) ICP of every kept edge, second optimisation
+4. refinement    multi-scale (coloured) ICP of every kept edge and of the loop closures
+                 the optimised poses reveal, second optimisation
 5. scene         all frames fused with the final poses; mesh, points, .glb, trajectories
 Each stage resumes from what an interrupted run finished (see `state.py`, `pair_cache.py`).
 """
@@ -27,7 +28,7 @@ from .inputs import FragmentSet, RGBDSequence, discover_input, read_fragment
 from .odometry import CheckedOdometry
 from .optimization import count_loop_closures, optimize_pose_graph
 from .pair_cache import PairCache, digest_of
-from .refinement import refine_pose_graph
+from .refinement import discover_loop_closures, refine_pose_graph
 from .registration import register_fragments
 from .scene import (SCENE_GLB, SCENE_MESH, SCENE_POINTS, TRAJECTORY_LOG, TRAJECTORY_TUM,
                     compose_frame_poses, integrate_scene, merge_fragments)
@@ -42,7 +43,7 @@ PAIR_CACHE = "cache/pairs"
 # Part of every stage key: bumped when a stage's results change for the same settings
 # (a stage's key chains into all later stages, so those are redone too).
 PIPELINE_VERSION = "2"
-STAGE_VERSIONS = {"registration": 3}
+STAGE_VERSIONS = {"registration": 4}
 
 # The config keys each stage's result depends on (its resume key hashes them).
 STAGE_SETTINGS = {
@@ -57,7 +58,7 @@ STAGE_SETTINGS = {
     "optimization": ("voxel_size", "preference_loop_closure_registration",
                      "edge_prune_threshold"),
     "refinement": ("voxel_size", "icp_method", "preference_loop_closure_registration",
-                   "edge_prune_threshold"),
+                   "edge_prune_threshold", "min_overlap_ratio"),
     "scene": ("tsdf_cubic_size", "sdf_trunc", "block_count", "depth_max", "depth_scale",
               "frame_rate"),
 }
@@ -202,15 +203,19 @@ def _optimize(run: _Run, source: str, target: str) -> dict[str, Any]:
 
 
 def refine(run: _Run) -> dict[str, Any]:
-    """Stage 4a-b: multi-scale ICP per kept edge, then the second optimisation."""
+    """Stage 4a-b: multi-scale ICP per kept edge and per discovered loop closure, then the
+    second optimisation."""
     optimized = read_pose_graph(run.out / GLOBAL_POSE_GRAPH_OPTIMIZED)
-    with run.bar("refinement", len(optimized.edges)) as bar:
+    clouds = [run.clouds[i] for i in run.graph_nodes]
+    discovered = discover_loop_closures(clouds, optimized, run.config)
+    with run.bar("refinement", len(optimized.edges) + len(discovered)) as bar:
         refined, diverged = refine_pose_graph([run.fragment_paths[i] for i in run.graph_nodes],
-                                              [run.clouds[i] for i in run.graph_nodes],
-                                              optimized, run.config, run.cache,
-                                              lambda: bar.update())
+                                              clouds, optimized, run.config, run.cache,
+                                              discovered, lambda: bar.update())
     write_pose_graph(run.out / REFINED_POSE_GRAPH, refined)
     return {"edges_refined": len(refined.edges), "icp_kept_initial": diverged,
+            "loop_closures_discovered": [[run.graph_nodes[s], run.graph_nodes[t]]
+                                         for s, t in discovered],
             **_optimize(run, REFINED_POSE_GRAPH, REFINED_POSE_GRAPH_OPTIMIZED)}
 
 

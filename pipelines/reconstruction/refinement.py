@@ -1,8 +1,11 @@
 """Stage 3b: refinement of every kept edge by multi-scale ICP from the optimised poses.
 
 Scales voxel_size, /2, /4 with 50, 30, 14 iterations (Open3D's reconstruction system);
-coloured ICP where both fragments have colour. The refined graph keeps the optimised node
-poses as its starting point and is optimised a second time.
+coloured ICP where both fragments have colour. Pairs without an edge whose fragments overlap
+by at least `min_overlap_ratio` once placed by the optimised poses are loop closures the
+back-end missed (or got wrong and the line process pruned): they are registered here by the
+same ICP from the optimised poses, as uncertain edges. The refined graph keeps the optimised
+node poses as its starting point and is optimised a second time.
 """
 from __future__ import annotations
 
@@ -13,16 +16,45 @@ import numpy as np
 import open3d as o3d
 
 from .icp import multiscale_icp
+from .information import INFORMATION_RULE
 from .pair_cache import PairCache
+from .registration import verification_cloud, verify_pair
 
 reg = o3d.pipelines.registration
 REFINE_ITERATIONS = [50, 30, 14]
 
 
+def relative_pose(graph: reg.PoseGraph, s: int, t: int) -> np.ndarray:
+    """Node s -> node t transformation implied by the graph's node poses."""
+    return np.linalg.inv(graph.nodes[t].pose) @ graph.nodes[s].pose
+
+
+def discover_loop_closures(clouds: Sequence[o3d.geometry.PointCloud], optimized: reg.PoseGraph,
+                           config: Mapping[str, Any]) -> list[tuple[int, int]]:
+    """Node pairs (s < t) without an edge in `optimized` whose clouds, placed by its poses,
+    overlap by at least `min_overlap_ratio` (the weak-edge rule's measure)."""
+    voxel = config["voxel_size"]
+    verification = [verification_cloud(cloud, voxel) for cloud in clouds]
+    linked = {(min(e.source_node_id, e.target_node_id), max(e.source_node_id, e.target_node_id))
+              for e in optimized.edges}
+    found = []
+    for s in range(len(clouds)):
+        for t in range(s + 1, len(clouds)):
+            if (s, t) in linked:
+                continue
+            _, overlap = verify_pair(verification[s], verification[t],
+                                     relative_pose(optimized, s, t), voxel)
+            if overlap >= config["min_overlap_ratio"]:
+                found.append((s, t))
+    return found
+
+
 def refine_pose_graph(paths: Sequence[Path], clouds: Sequence[o3d.geometry.PointCloud],
                       optimized: reg.PoseGraph, config: Mapping[str, Any], cache: PairCache,
+                      discovered: Sequence[tuple[int, int]] = (),
                       on_edge: Callable[[], None] = lambda: None) -> tuple[reg.PoseGraph, int]:
-    """Re-register each edge of `optimized` by multi-scale ICP.
+    """Re-register each edge of `optimized`, and each `discovered` pair (new uncertain edges,
+    see `discover_loop_closures`), by ICP from the optimised poses.
 
     Returns the refined graph and the number of edges where ICP diverged and the optimised
     relative pose was kept (see `multiscale_icp`).
@@ -30,13 +62,14 @@ def refine_pose_graph(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Point
     voxel = config["voxel_size"]
     scales = [voxel, voxel / 2, voxel / 4]
     settings = {"voxel_sizes": scales, "iterations": REFINE_ITERATIONS,
-                "icp_method": config["icp_method"]}
+                "icp_method": config["icp_method"], "information": INFORMATION_RULE}
+    edges = [(e.source_node_id, e.target_node_id, e.uncertain) for e in optimized.edges]
+    edges += [(s, t, True) for s, t in discovered]
     refined, diverged = reg.PoseGraph(), 0
     for node in optimized.nodes:
         refined.nodes.append(reg.PoseGraphNode(np.asarray(node.pose)))
-    for edge in optimized.edges:
-        s, t = edge.source_node_id, edge.target_node_id
-        init = np.linalg.inv(optimized.nodes[t].pose) @ optimized.nodes[s].pose
+    for s, t, uncertain in edges:
+        init = relative_pose(optimized, s, t)
         key = cache.key("refine-icp", paths[s], paths[t], settings, init)
         record = cache.get(key)
         if record is None:
@@ -46,6 +79,6 @@ def refine_pose_graph(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Point
                                icp_kept_initial=kept_initial)
         diverged += bool(record["icp_kept_initial"])
         refined.edges.append(reg.PoseGraphEdge(s, t, record["transformation"],
-                                               record["information"], uncertain=edge.uncertain))
+                                               record["information"], uncertain=uncertain))
         on_edge()
     return refined, diverged

@@ -6,10 +6,11 @@ candidate* registered by the chosen back-end. Fragment folders (no frames) regis
 pair with the back-end and treat accepted consecutive pairs as odometry edges.
 
 Weak-edge rule (Open3D's, with the threshold exposed): a back-end result is rejected if its
-transformation is the identity (the back-end found nothing) or if its overlap ratio
-`information[5, 5] / min(|S|, |T|)` -- the share of the smaller cloud, voxelised at
-`voxel_size`, with a correspondence within 1.4 voxels -- is below `min_overlap_ratio`.
-Kept loop closures are `uncertain` edges, which global optimisation may still prune.
+transformation is the identity (the back-end found nothing) or if its overlap ratio -- the
+share of the smaller cloud, voxelised at `voxel_size`, with a correspondence within 1.4
+voxels -- is below `min_overlap_ratio`.
+Kept loop closures are `uncertain` edges, which global optimisation may still prune. Every
+edge carries point-to-plane information (`information.py`).
 """
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ import open3d as o3d
 
 from .backends import backend_settings, register_global
 from .icp import multiscale_icp
+from .information import INFORMATION_RULE, edge_information
 from .numerics import quantize_information, quantize_transform
 from .pair_cache import PairCache
 
@@ -28,17 +30,28 @@ reg = o3d.pipelines.registration
 ODOMETRY_ICP_ITERATIONS = 50
 
 
-def overlap_ratio(information: np.ndarray, source: o3d.geometry.PointCloud,
-                  target: o3d.geometry.PointCloud) -> float:
-    """Share of the smaller cloud with a correspondence (information[5, 5] counts them)."""
-    return float(information[5, 5]) / max(min(len(source.points), len(target.points)), 1)
+def verification_cloud(cloud: o3d.geometry.PointCloud, voxel: float) -> o3d.geometry.PointCloud:
+    """`cloud` voxelised at `voxel`, normals from a 2-voxel radius (Open3D's preprocessing)."""
+    down = cloud.voxel_down_sample(voxel)
+    down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
+    return down
+
+
+def verify_pair(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
+                transformation: np.ndarray, voxel: float) -> tuple[np.ndarray, float]:
+    """Information and overlap ratio of verification clouds `source` -> `target` aligned by
+    `transformation` (correspondences within 1.4 voxels)."""
+    information, matched = edge_information(source, target, transformation, 1.4 * voxel)
+    smaller = min(len(source.points), len(target.points))
+    return quantize_information(information), matched / max(smaller, 1)
 
 
 def register_odometry_pair(paths: Sequence[Path], clouds: Sequence[o3d.geometry.PointCloud],
                            s: int, t: int, init: np.ndarray, config: Mapping[str, Any],
                            cache: PairCache) -> dict[str, Any]:
     """ICP-verified odometry edge between consecutive fragments s and t = s + 1."""
-    settings = {"voxel_size": config["voxel_size"], "icp_method": config["icp_method"]}
+    settings = {"voxel_size": config["voxel_size"], "icp_method": config["icp_method"],
+                "information": INFORMATION_RULE}
     key = cache.key("odometry-icp", paths[s], paths[t], settings, init)
     record = cache.get(key)
     if record is None:
@@ -51,23 +64,23 @@ def register_odometry_pair(paths: Sequence[Path], clouds: Sequence[o3d.geometry.
 
 
 def register_loop_closure_pair(paths: Sequence[Path],
-                               clouds: Sequence[o3d.geometry.PointCloud], s: int, t: int,
+                               clouds: Sequence[o3d.geometry.PointCloud],
+                               verification: Sequence[o3d.geometry.PointCloud], s: int, t: int,
                                config: Mapping[str, Any], cache: PairCache) -> dict[str, Any]:
-    """Back-end registration of fragments s and t, judged by the weak-edge rule."""
+    """Back-end registration of fragments s and t, judged by the weak-edge rule on the
+    `verification` clouds (see `verification_cloud`). Only the back-end's answer is cached:
+    the information and overlap follow from it."""
     backend = config["global_registration"]
     key = cache.key(f"global-{backend}", paths[s], paths[t], backend_settings(backend, config))
     record = cache.get(key)
-    voxel = config["voxel_size"]
     if record is None:
         result = register_global(backend, clouds[s], clouds[t], config)
-        transformation = quantize_transform(result.transformation)
-        source_down = clouds[s].voxel_down_sample(voxel)
-        target_down = clouds[t].voxel_down_sample(voxel)
-        information = quantize_information(reg.get_information_matrix_from_point_clouds(
-            source_down, target_down, 1.4 * voxel, transformation))
-        record = cache.put(key, transformation, information,
-                           overlap=overlap_ratio(information, source_down, target_down),
+        record = cache.put(key, quantize_transform(result.transformation),
                            fitness=float(result.fitness))
+    information, overlap = verify_pair(verification[s], verification[t],
+                                       record["transformation"], config["voxel_size"])
+    record = {"transformation": record["transformation"], "fitness": record["fitness"],
+              "information": information, "overlap": overlap}
     if np.allclose(record["transformation"], np.identity(4)):
         kept, reason = False, "back-end returned the identity (no registration found)"
     elif record["overlap"] < config["min_overlap_ratio"]:
@@ -159,13 +172,15 @@ def register_fragments(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Poin
     pairs passes the weak-edge rule cannot be placed: the graph holds the largest connected
     set of fragments (all of them for RGB-D input, which odometry edges connect).
     """
+    verification = [verification_cloud(cloud, config["voxel_size"]) for cloud in clouds]
     edges = []
     for s, t in candidate_pairs(len(paths)):
         if odometry_init is not None and t == s + 1:
             edges.append(register_odometry_pair(paths, clouds, s, t, odometry_init(s), config,
                                                 cache))
         else:
-            edges.append(register_loop_closure_pair(paths, clouds, s, t, config, cache))
+            edges.append(register_loop_closure_pair(paths, clouds, verification, s, t,
+                                                     config, cache))
         on_pair()
     nodes = largest_component(len(paths), edges)
     if len(nodes) < 2:

@@ -1,0 +1,44 @@
+"""Information of an aligned pair: the point-to-plane Hessian, for pose-graph edges.
+
+Open3D's `get_information_matrix_from_point_clouds` is point-to-point information: every
+correspondence pins all three translations, so an ICP edge between two views of a plain wall
+claims to know the slide along the wall as well as the distance to it, and the pose graph
+trusts that slide. ICP aligns by the point-to-plane residual n . (R p + t - q); its Hessian
+sum J^T J, J = [q x n, n] per correspondence (target point q, normal n; rotation first, as
+Open3D), is small exactly along such slides, so with it the other edges decide them.
+Held-out synthetic sequences, same fragments and edges (BENCHMARKS.md, session 10):
+multiway ATE fell 10-40 % for all three back-ends.
+"""
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+# Part of the cache key of every cached result that holds an information matrix.
+INFORMATION_RULE = "point-to-plane"
+
+
+def point_to_plane_hessian(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
+                           transformation: np.ndarray, max_distance: float
+                           ) -> tuple[np.ndarray, int]:
+    """Sum of J^T J (6x6) over the source points, moved by `transformation`, that have a
+    target point (with normal) within `max_distance`; and how many such points there are."""
+    moved = np.asarray(source.points) @ transformation[:3, :3].T + transformation[:3, 3]
+    target_points = np.asarray(target.points)
+    if len(moved) == 0 or len(target_points) == 0:
+        return np.zeros((6, 6)), 0
+    distance, index = cKDTree(target_points).query(moved, distance_upper_bound=max_distance)
+    matched = np.isfinite(distance)
+    normals = np.asarray(target.normals)[index[matched]]
+    jacobian = np.hstack([np.cross(target_points[index[matched]], normals), normals])
+    return jacobian.T @ jacobian, int(matched.sum())
+
+
+def edge_information(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
+                     transformation: np.ndarray, max_distance: float) -> tuple[np.ndarray, int]:
+    """Pose-graph information of the edge source -> target -- the point-to-plane Hessian plus
+    the identity (a weak prior, so that directions no correspondence constrains are not
+    singular) -- and the number of correspondences."""
+    hessian, matched = point_to_plane_hessian(source, target, transformation, max_distance)
+    return hessian + np.identity(6), matched

@@ -1,0 +1,100 @@
+"""Point-to-plane edge information: what a pair constrains, and what the pose graph does
+with it."""
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+
+from pipelines.reconstruction.information import edge_information, point_to_plane_hessian
+from pipelines.reconstruction.optimization import optimize_pose_graph
+
+reg = o3d.pipelines.registration
+
+
+def _cloud(points: np.ndarray, normals: np.ndarray) -> o3d.geometry.PointCloud:
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    cloud.normals = o3d.utility.Vector3dVector(normals)
+    return cloud
+
+
+def _wall(rng, count: int = 1000) -> o3d.geometry.PointCloud:
+    points = rng.uniform(-1, 1, (count, 3))
+    points[:, 2] = 1.5
+    return _cloud(points, np.tile([0.0, 0.0, 1.0], (count, 1)))
+
+
+def _box_corner(rng, count: int = 300) -> o3d.geometry.PointCloud:
+    """Three orthogonal faces: every motion changes some residual."""
+    faces = []
+    for axis in range(3):
+        points = rng.uniform(0, 1, (count, 3))
+        points[:, axis] = 0.0
+        normals = np.zeros((count, 3))
+        normals[:, axis] = 1.0
+        faces.append((points, normals))
+    return _cloud(np.concatenate([f[0] for f in faces]), np.concatenate([f[1] for f in faces]))
+
+
+def test_hessian_matches_the_per_correspondence_formula():
+    rng = np.random.default_rng(0)
+    target = _box_corner(rng)
+    source = o3d.geometry.PointCloud(target)
+    motion = np.identity(4)
+    motion[:3, 3] = [0.004, -0.003, 0.002]
+    hessian, matched = point_to_plane_hessian(source, target, motion, 0.05)
+    moved = np.asarray(source.points) + motion[:3, 3]
+    points, normals = np.asarray(target.points), np.asarray(target.normals)
+    expected = np.zeros((6, 6))
+    for point in moved:  # nearest target point, by brute force
+        j = np.argmin(np.linalg.norm(points - point, axis=1))
+        row = np.concatenate([np.cross(points[j], normals[j]), normals[j]])
+        expected += np.outer(row, row)
+    assert matched == len(moved)
+    np.testing.assert_allclose(hessian, expected, rtol=1e-9, atol=1e-9)
+
+
+def test_a_wall_pins_only_its_normal_while_open3d_pins_every_translation():
+    rng = np.random.default_rng(1)
+    wall = _wall(rng)
+    information, matched = edge_information(wall, wall, np.identity(4), 0.05)
+    assert matched == 1000
+    translation = information[3:, 3:]
+    np.testing.assert_allclose(np.diag(translation), [1.0, 1.0, 1001.0])  # slides: regulariser only
+    open3d = np.asarray(reg.get_information_matrix_from_point_clouds(wall, wall, 0.05,
+                                                                    np.identity(4)))
+    np.testing.assert_allclose(np.diag(open3d)[3:], [1000.0] * 3)
+
+
+def test_no_correspondences_gives_the_regulariser_alone():
+    rng = np.random.default_rng(2)
+    wall = _wall(rng)
+    far = np.identity(4)
+    far[2, 3] = 5.0
+    information, matched = edge_information(wall, wall, far, 0.05)
+    assert matched == 0
+    np.testing.assert_array_equal(information, np.identity(6))
+
+
+def test_the_pose_graph_takes_a_slide_from_the_edge_that_sees_it():
+    """Two edges between the same nodes: a big wall pair that says "no slide" and a small
+    corner pair that says "slid 10 cm along the wall". With point-to-plane information the
+    optimum slides: the wall knows nothing about it."""
+    rng = np.random.default_rng(3)
+    wall, corner = _wall(rng), _box_corner(rng)
+    slid = np.identity(4)
+    slid[0, 3] = 0.1
+
+    def optimised_slide(wall_information: np.ndarray, corner_information: np.ndarray) -> float:
+        graph = reg.PoseGraph()
+        graph.nodes.append(reg.PoseGraphNode(np.identity(4)))
+        graph.nodes.append(reg.PoseGraphNode(np.identity(4)))
+        graph.edges.append(reg.PoseGraphEdge(0, 1, np.identity(4), wall_information,
+                                             uncertain=False))
+        graph.edges.append(reg.PoseGraphEdge(0, 1, slid, corner_information, uncertain=False))
+        optimised = optimize_pose_graph(graph, 0.07, 5.0)
+        source_to_target = np.linalg.inv(optimised.nodes[1].pose) @ optimised.nodes[0].pose
+        return float(source_to_target[0, 3])
+
+    plane = optimised_slide(edge_information(wall, wall, np.identity(4), 0.05)[0],
+                            edge_information(corner, corner, np.identity(4), 0.05)[0])
+    assert abs(plane - 0.1) < 0.005

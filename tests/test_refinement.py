@@ -1,0 +1,68 @@
+"""Refinement: loop closures found from the optimised poses, registered by ICP."""
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+
+from pipelines.reconstruction import load_config
+from pipelines.reconstruction.pair_cache import PairCache
+from pipelines.reconstruction.refinement import discover_loop_closures, refine_pose_graph
+
+reg = o3d.pipelines.registration
+
+
+def _room_corner(rng, offset: float) -> o3d.geometry.PointCloud:
+    """Floor and two walls of a 2 m corner, shifted by `offset` along x, coloured."""
+    faces = []
+    for axis in range(3):
+        points = rng.uniform(0, 2, (4000, 3))
+        points[:, axis] = 0.0
+        faces.append(points)
+    points = np.concatenate(faces) + [offset, 0.0, 0.0]
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    cloud.colors = o3d.utility.Vector3dVector(rng.uniform(0, 1, points.shape))
+    return cloud
+
+
+def _graph(poses: list[np.ndarray], edges: list[tuple[int, int]]) -> reg.PoseGraph:
+    graph = reg.PoseGraph()
+    for pose in poses:
+        graph.nodes.append(reg.PoseGraphNode(pose))
+    for s, t in edges:
+        graph.edges.append(reg.PoseGraphEdge(
+            s, t, np.linalg.inv(poses[t]) @ poses[s], np.identity(6), uncertain=t != s + 1))
+    return graph
+
+
+def test_overlapping_pairs_without_an_edge_are_discovered():
+    rng = np.random.default_rng(0)
+    # fragment 2 is fragment 0's corner moved 1 m along x: it shares about a third of its
+    # points (half the floor, half of one wall); fragment 1 lies 10 m away
+    clouds = [_room_corner(rng, 0.0), _room_corner(rng, 10.0), _room_corner(rng, 1.0)]
+    poses = [np.identity(4)] * 3
+    chain = _graph(poses, [(0, 1), (1, 2)])
+    loose = load_config(None, {"voxel_size": 0.05, "min_overlap_ratio": 0.2})
+    assert discover_loop_closures(clouds, chain, loose) == [(0, 2)]
+    assert discover_loop_closures(clouds, _graph(poses, [(0, 1), (1, 2), (0, 2)]), loose) == []
+    strict = load_config(None, {"voxel_size": 0.05, "min_overlap_ratio": 0.5})
+    assert discover_loop_closures(clouds, chain, strict) == []
+
+
+def test_discovered_pairs_become_uncertain_icp_edges(tmp_path):
+    rng = np.random.default_rng(1)
+    clouds = [_room_corner(rng, 0.0), _room_corner(rng, 10.0), _room_corner(rng, 0.0)]
+    paths = []
+    for i, cloud in enumerate(clouds):
+        paths.append(tmp_path / f"fragment_{i:03d}.ply")
+        o3d.io.write_point_cloud(str(paths[-1]), cloud)
+    # the optimised poses put fragment 2 2 cm off fragment 0; ICP must close the gap
+    off = np.identity(4)
+    off[:3, 3] = [0.02, -0.01, 0.01]
+    optimized = _graph([np.identity(4), np.identity(4), off], [(0, 1), (1, 2)])
+    config = load_config(None, {"voxel_size": 0.05, "icp_method": "point_to_plane"})
+    refined, _ = refine_pose_graph(paths, clouds, optimized, config,
+                                   PairCache(tmp_path / "cache"), [(0, 2)])
+    assert [(e.source_node_id, e.target_node_id, e.uncertain) for e in refined.edges] == [
+        (0, 1, False), (1, 2, False), (0, 2, True)]
+    np.testing.assert_allclose(np.asarray(refined.edges[2].transformation), np.identity(4),
+                               atol=2e-3)
