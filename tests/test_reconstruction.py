@@ -122,6 +122,22 @@ def test_changed_backend_keeps_fragments_and_redoes_registration(run, tmp_path):
     assert report["stages"]["registration"]["backend"] == "fgr"
 
 
+def test_loop_closure_discovery_redoes_refinement_only(run, tmp_path):
+    out, _ = run
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    report = reconstruct(FRAMES, copy, {**CONFIG, "discover_loop_closures": True})
+    stages = report["stages"]
+    assert all(stages[name]["resumed"] for name in ("fragments", "registration", "optimization"))
+    assert not stages["refinement"]["resumed"]
+    discovered = stages["refinement"]["loop_closures_discovered"]
+    assert stages["refinement"]["edges_refined"] == stages["optimization"]["edges_out"] + len(
+        discovered)
+    ate = evaluate_trajectory_files(copy / "scene" / "trajectory.log",
+                                    FRAMES / "odometry.log").ate_rmse
+    assert ate < 0.01  # metres, as without discovery
+
+
 @pytest.mark.parametrize("kill_when", ["fragments/fragment_000.json", ".state/fragments.json"])
 def test_resume_after_kill_gives_same_trajectory(run, tmp_path, kill_when):
     """Killed while the first fragment is made, or after stage 1; the rerun ends the same."""

@@ -169,6 +169,8 @@ def test_config_defaults_aliases_and_errors(tmp_path):
         load_config(None, {"global_registration": "icp"})
     with pytest.raises(ValueError, match="n_frames_per_fragment"):
         load_config(None, {"n_frames_per_fragment": 0})
+    with pytest.raises(ValueError, match="discover_loop_closures.*true or false"):
+        load_config(None, {"discover_loop_closures": "yes"})
     path.write_text("{not json")
     with pytest.raises(ValueError, match="not valid JSON"):
         load_config(path)

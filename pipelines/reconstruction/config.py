@@ -51,6 +51,10 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "preference_loop_closure_registration": 5.0,
     "edge_prune_threshold": 0.25,     # (new name; Open3D's line-process prune default)
     "icp_method": "color",            # falls back to point_to_plane for fragments without colour
+    "discover_loop_closures": False,  # (new) refinement also registers, by ICP, pairs that
+                                      # overlap by min_overlap_ratio under the optimised
+                                      # poses (refinement.py); helps a back-end that misses
+                                      # loop closures, can hurt after a poor first optimisation
     # Determinism
     "seed": 0,                        # (new)
 }
@@ -111,6 +115,9 @@ def validate_config(config: Mapping[str, Any]) -> dict[str, Any]:
                 "ransac_max_iteration", "seed"):
         if isinstance(merged[key], bool) or not isinstance(merged[key], int):
             raise ValueError(f"config key {key!r} must be an integer, got {merged[key]!r}")
+    if not isinstance(merged["discover_loop_closures"], bool):
+        raise ValueError("config key 'discover_loop_closures' must be true or false, got "
+                         f"{merged['discover_loop_closures']!r}")
     if not 0 <= merged["depth_min"] < merged["depth_max"]:
         raise ValueError(f"depth_min {merged['depth_min']} must be >= 0 and below depth_max "
                          f"{merged['depth_max']}")

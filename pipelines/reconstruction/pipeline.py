@@ -3,8 +3,9 @@
 1. fragments     (RGB-D input only) odometry, fragment pose graphs, TSDF fragments
 2. registration  odometry edges + loop closures by the back-end, weak edges rejected
 3. optimization  global LM optimisation with line processes
-4. refinement    multi-scale (coloured) ICP of every kept edge and of the loop closures
-                 the optimised poses reveal, second optimisation
+4. refinement    multi-scale (coloured) ICP of every kept edge (and, with
+                 `discover_loop_closures`, of the pairs the optimised poses overlap), second
+                 optimisation
 5. scene         all frames fused with the final poses; mesh, points, .glb, trajectories
 Each stage resumes from what an interrupted run finished (see `state.py`, `pair_cache.py`).
 """
@@ -58,7 +59,7 @@ STAGE_SETTINGS = {
     "optimization": ("voxel_size", "preference_loop_closure_registration",
                      "edge_prune_threshold"),
     "refinement": ("voxel_size", "icp_method", "preference_loop_closure_registration",
-                   "edge_prune_threshold", "min_overlap_ratio"),
+                   "edge_prune_threshold", "min_overlap_ratio", "discover_loop_closures"),
     "scene": ("tsdf_cubic_size", "sdf_trunc", "block_count", "depth_max", "depth_scale",
               "frame_rate"),
 }
@@ -203,11 +204,12 @@ def _optimize(run: _Run, source: str, target: str) -> dict[str, Any]:
 
 
 def refine(run: _Run) -> dict[str, Any]:
-    """Stage 4a-b: multi-scale ICP per kept edge and per discovered loop closure, then the
-    second optimisation."""
+    """Stage 4a-b: multi-scale ICP per kept edge (and per discovered loop closure, when
+    configured), then the second optimisation."""
     optimized = read_pose_graph(run.out / GLOBAL_POSE_GRAPH_OPTIMIZED)
     clouds = [run.clouds[i] for i in run.graph_nodes]
-    discovered = discover_loop_closures(clouds, optimized, run.config)
+    discovered = (discover_loop_closures(clouds, optimized, run.config)
+                  if run.config["discover_loop_closures"] else [])
     with run.bar("refinement", len(optimized.edges) + len(discovered)) as bar:
         refined, diverged = refine_pose_graph([run.fragment_paths[i] for i in run.graph_nodes],
                                               clouds, optimized, run.config, run.cache,

@@ -1,11 +1,14 @@
 """Stage 3b: refinement of every kept edge by multi-scale ICP from the optimised poses.
 
 Scales voxel_size, /2, /4 with 50, 30, 14 iterations (Open3D's reconstruction system);
-coloured ICP where both fragments have colour. Pairs without an edge whose fragments overlap
-by at least `min_overlap_ratio` once placed by the optimised poses are loop closures the
-back-end missed (or got wrong and the line process pruned): they are registered here by the
-same ICP from the optimised poses, as uncertain edges. The refined graph keeps the optimised
-node poses as its starting point and is optimised a second time.
+coloured ICP where both fragments have colour. With `discover_loop_closures`, pairs without
+an edge whose fragments overlap by at least `min_overlap_ratio` once placed by the optimised
+poses -- loop closures the back-end missed, or got wrong and the line process pruned -- are
+registered by the same ICP from the optimised poses, as uncertain edges. On held-out
+sequences that cut fgr's ATE by up to 3 mm, but ICP from a poor first optimisation can
+converge wrongly: on the demo scan it cost geotransformer 2 mm (BENCHMARKS.md, session 10),
+hence off by default. The refined graph keeps the optimised node poses as its starting point
+and is optimised a second time.
 """
 from __future__ import annotations
 
