@@ -11,10 +11,17 @@ import open3d as o3d
 reg = o3d.pipelines.registration
 
 
-def preprocess_fpfh(pcd: o3d.geometry.PointCloud, voxel_size: float):
-    """Voxel-downsample, estimate normals and compute FPFH (tutorial radii 2x / 5x voxel)."""
+def downsample_with_normals(pcd: o3d.geometry.PointCloud,
+                            voxel_size: float) -> o3d.geometry.PointCloud:
+    """Voxel-downsample and estimate normals from a 2-voxel radius (the tutorial's)."""
     down = pcd.voxel_down_sample(voxel_size)
     down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel_size, max_nn=30))
+    return down
+
+
+def preprocess_fpfh(pcd: o3d.geometry.PointCloud, voxel_size: float):
+    """Voxel-downsample, estimate normals and compute FPFH (tutorial radii 2x / 5x voxel)."""
+    down = downsample_with_normals(pcd, voxel_size)
     fpfh = reg.compute_fpfh_feature(
         down, o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel_size, max_nn=100))
     return down, fpfh

@@ -34,4 +34,5 @@ from .scene import integrate_scene, merge_fragments
 
 __all__ = ["DEFAULT_CONFIG", "load_config", "discover_input", "make_fragment",
            "make_fragment_pose_graph", "register_fragments", "optimize_pose_graph",
-           "discover_loop_closures", "refine_pose_graph", "integrate_scene", "merge_fragments", "reconstruct"]
+           "discover_loop_closures", "refine_pose_graph", "integrate_scene", "merge_fragments",
+           "reconstruct"]

@@ -1,9 +1,9 @@
 """Stage 1: fragments from an RGB-D sequence.
 
 Per fragment of `n_frames_per_fragment` frames: RGB-D odometry (checked by depth ICP and
-for degenerate directions, see `odometry.py`) between consecutive frames and between keyframes (every
-`n_keyframes_per_n_frame`-th frame, initialised from the odometry
-chain), a fragment pose graph optimised with line processes, and TSDF fusion of its frames
+for degenerate directions, see `odometry.py`) between consecutive frames and between
+keyframes (every `n_keyframes_per_n_frame`-th frame, initialised from the odometry chain),
+a fragment pose graph optimised with line processes, and TSDF fusion of its frames
 (VoxelBlockGrid) into a coloured point cloud in the frame of its first camera.
 """
 from __future__ import annotations
@@ -17,7 +17,7 @@ import open3d as o3d
 from .geometry_files import read_pose_graph, write_point_cloud, write_pose_graph
 from .inputs import RGBDSequence, read_frame
 from .odometry import CheckedOdometry
-from .optimization import count_loop_closures, optimize_pose_graph
+from .optimization import count_loop_closures, optimize_pose_graph, relative_pose
 from .tsdf import TSDFVolume
 
 reg = o3d.pipelines.registration
@@ -56,10 +56,9 @@ def make_fragment_pose_graph(sequence: RGBDSequence, frames: range,
         for target in keyframes[i + 1:]:
             if target == source + 1:
                 continue
-            init = (np.linalg.inv(pose_graph.nodes[target].pose)
-                    @ pose_graph.nodes[source].pose)
-            success, transformation, information = rgbd_odometry(frames[source], frames[target], init,
-                                                                 init_is_prior=False)
+            init = relative_pose(pose_graph, source, target)
+            success, transformation, information = rgbd_odometry(
+                frames[source], frames[target], init, init_is_prior=False)
             if success:
                 pose_graph.edges.append(reg.PoseGraphEdge(source, target, transformation,
                                                           information, uncertain=True))

@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
+from o3d_geotr.baselines import downsample_with_normals
+
 from .information import edge_information
 from .numerics import quantize_information, quantize_transform
 
@@ -44,10 +46,7 @@ def multiscale_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCl
     transformation, lost = init, False
     for voxel, iterations in zip(voxel_sizes, max_iterations):
         distance = 1.4 * voxel
-        src, tgt = source.voxel_down_sample(voxel), target.voxel_down_sample(voxel)
-        for cloud in (src, tgt):
-            cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel,
-                                                                         max_nn=30))
+        src, tgt = downsample_with_normals(source, voxel), downsample_with_normals(target, voxel)
         criteria = reg.ICPConvergenceCriteria(relative_fitness=1e-6, relative_rmse=1e-6,
                                               max_iteration=iterations)
         try:

@@ -30,6 +30,11 @@ def optimize_pose_graph(pose_graph: reg.PoseGraph, max_correspondence_distance: 
     return optimized
 
 
+def relative_pose(pose_graph: reg.PoseGraph, s: int, t: int) -> np.ndarray:
+    """Node s -> node t transformation implied by the graph's node poses."""
+    return np.linalg.inv(pose_graph.nodes[t].pose) @ pose_graph.nodes[s].pose
+
+
 def count_loop_closures(pose_graph: reg.PoseGraph) -> int:
     """Number of uncertain (loop-closure) edges."""
     return sum(1 for edge in pose_graph.edges if edge.uncertain)

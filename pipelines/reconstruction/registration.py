@@ -20,6 +20,8 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import open3d as o3d
 
+from o3d_geotr.baselines import downsample_with_normals
+
 from .backends import backend_settings, register_global
 from .icp import multiscale_icp
 from .information import INFORMATION_RULE, edge_information
@@ -28,13 +30,6 @@ from .pair_cache import PairCache
 
 reg = o3d.pipelines.registration
 ODOMETRY_ICP_ITERATIONS = 50
-
-
-def verification_cloud(cloud: o3d.geometry.PointCloud, voxel: float) -> o3d.geometry.PointCloud:
-    """`cloud` voxelised at `voxel`, normals from a 2-voxel radius (Open3D's preprocessing)."""
-    down = cloud.voxel_down_sample(voxel)
-    down.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=2 * voxel, max_nn=30))
-    return down
 
 
 def verify_pair(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
@@ -68,8 +63,8 @@ def register_loop_closure_pair(paths: Sequence[Path],
                                verification: Sequence[o3d.geometry.PointCloud], s: int, t: int,
                                config: Mapping[str, Any], cache: PairCache) -> dict[str, Any]:
     """Back-end registration of fragments s and t, judged by the weak-edge rule on the
-    `verification` clouds (see `verification_cloud`). Only the back-end's answer is cached:
-    the information and overlap follow from it."""
+    `verification` clouds (`downsample_with_normals` at `voxel_size`). Only the back-end's
+    answer is cached: the information and overlap follow from it."""
     backend = config["global_registration"]
     key = cache.key(f"global-{backend}", paths[s], paths[t], backend_settings(backend, config))
     record = cache.get(key)
@@ -172,7 +167,7 @@ def register_fragments(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Poin
     pairs passes the weak-edge rule cannot be placed: the graph holds the largest connected
     set of fragments (all of them for RGB-D input, which odometry edges connect).
     """
-    verification = [verification_cloud(cloud, config["voxel_size"]) for cloud in clouds]
+    verification = [downsample_with_normals(cloud, config["voxel_size"]) for cloud in clouds]
     edges = []
     for s, t in candidate_pairs(len(paths)):
         if odometry_init is not None and t == s + 1:
