@@ -95,8 +95,10 @@ def test_wrong_depth_scale_is_explained(frames):
 @needs_frames
 def test_first_view_beyond_depth_max_warns_and_goes_on(frames):
     """Plausible units but a far first view (a large room): a warning naming the file and the
-    setting, not an error; fusion keeps the pixels nearer than depth_max."""
-    with pytest.warns(UserWarning, match="00000.png.*beyond depth_max 0.5 m"):
+    setting, with a value to raise it to, not an error; fusion keeps the pixels nearer than
+    depth_max."""
+    with pytest.warns(UserWarning, match=r"00000.png: 100% of its depth is beyond depth_max "
+                      r"0.5 m.*raise depth_max, e.g. to \d\.\d m"):
         sequence = discover_input(frames, load_config(None, {"depth_max": 0.5}))
     assert len(sequence) == 5
 

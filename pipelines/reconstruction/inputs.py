@@ -23,6 +23,10 @@ IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 IMAGE_SIGNATURES = (b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff")
 # Median depth of the first frame must fall here (metres) for the depth scale to be plausible.
 PLAUSIBLE_MEDIAN_DEPTH = (0.2, 15.0)
+# Warn when more of the first view than this lies beyond depth_max. The warning suggests a
+# value: on the held-out l_shape sequence (74 % of its first view beyond 3 m) depth_max 4 m
+# cut FPFH + RANSAC's multiway ATE from 18.2 to 13.5 mm (BENCHMARKS.md, session 11).
+FAR_DEPTH_SHARE = 0.5
 LAYOUT_HELP = ("expected an RGB-D folder (color/ or image/ with depth/, JPEG/PNG, optional "
                "camera_intrinsic.json) or a folder of fragment point clouds (*.ply)")
 
@@ -170,10 +174,13 @@ def _check_depth_scale(sequence: RGBDSequence, config: Mapping[str, Any]) -> Non
                          f"{sequence.depth_scale:g}; expected {low}-{high} m for an indoor RGB-D "
                          "scan. Set depth_scale to the depth units per metre (1000 for "
                          "millimetre PNGs, 5000 for TUM)")
-    if median > config["depth_max"]:   # plausible units, far view: fusion keeps the near part
-        warnings.warn(f"{depth_path}: median depth {median:.3g} m is beyond depth_max "
-                      f"{config['depth_max']} m, so most of its pixels are ignored; raise "
-                      "depth_max if the scan is of a large room", stacklevel=2)
+    metres = valid / sequence.depth_scale
+    beyond = float(np.mean(metres > config["depth_max"]))
+    if beyond > FAR_DEPTH_SHARE:   # plausible units, far view: odometry and fusion lose it
+        warnings.warn(f"{depth_path}: {beyond:.0%} of its depth is beyond depth_max "
+                      f"{config['depth_max']} m and ignored by odometry and fusion; for a large "
+                      f"room raise depth_max, e.g. to {np.percentile(metres, 90):.1f} m (90 % "
+                      "of this view), within your sensor's reliable range", stacklevel=2)
 
 
 def discover_rgbd_sequence(root: str | Path, config: Mapping[str, Any]) -> RGBDSequence:
