@@ -32,8 +32,11 @@ from pipelines.reconstruction.odometry import transform_deviation  # noqa: E402
 from pipelines.reconstruction.pair_cache import PairCache  # noqa: E402
 from pipelines.reconstruction.pipeline import PAIR_CACHE, REPORT  # noqa: E402
 from pipelines.reconstruction.registration import register_loop_closure_pair  # noqa: E402
+from multiway import WRONG_LOOP_CLOSURE  # noqa: E402  (bench/, the script's folder)
 
-ACCURATE, ROUGH = 0.1, 0.5   # metres at 1 m, see transform_deviation
+# metres at 1 m (see transform_deviation); accurate is what bench/multiway.py does not
+# count as wrong
+ACCURATE, ROUGH = WRONG_LOOP_CLOSURE, 0.5
 
 
 def score_run(run: Path, camera_to_world: list[np.ndarray], overrides: dict) -> list[dict]:

@@ -167,14 +167,14 @@ def _check_depth_scale(sequence: RGBDSequence, config: Mapping[str, Any]) -> Non
     if valid.size < 0.05 * values.size:
         raise ValueError(f"{depth_path} has almost no valid depth ({valid.size} of "
                          f"{values.size} pixels): a truncated, blank or non-depth image?")
-    median = float(np.median(valid)) / sequence.depth_scale
+    metres = valid / sequence.depth_scale
+    median = float(np.median(metres))
     low, high = PLAUSIBLE_MEDIAN_DEPTH
     if not low <= median <= high:
         raise ValueError(f"{depth_path}: median depth is {median:.3g} m with depth_scale "
                          f"{sequence.depth_scale:g}; expected {low}-{high} m for an indoor RGB-D "
                          "scan. Set depth_scale to the depth units per metre (1000 for "
                          "millimetre PNGs, 5000 for TUM)")
-    metres = valid / sequence.depth_scale
     beyond = float(np.mean(metres > config["depth_max"]))
     if beyond > FAR_DEPTH_SHARE:   # plausible units, far view: odometry and fusion lose it
         warnings.warn(f"{depth_path}: {beyond:.0%} of its depth is beyond depth_max "
