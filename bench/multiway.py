@@ -7,8 +7,10 @@ in the same process; stage 1 (fragments) is made once per sequence and shared, s
 back-ends see identical fragments. Prints ATE (m) per sequence and back-end, wall time per
 stage (median of --repeats runs), loop closures kept / rejected / pruned, how many of the
 loop closures that survived the first optimisation are wrong against the ground truth
-(relative pose off by more than WRONG_LOOP_CLOSURE m at 1 m), and whether geotransformer
-beat both classical back-ends. Back-ends that cannot run here (e.g.
+(relative pose off by more than WRONG_LOOP_CLOSURE m at 1 m), the stage-1 floor (the ATE
+left if every fragment were placed perfectly: each fragment's own trajectory rigidly aligned
+to the ground truth on its own, so only its odometry drift remains; the same for every
+back-end), and whether geotransformer beat both classical back-ends. Back-ends that cannot run here (e.g.
 geotransformer without weights) are reported as unavailable, not skipped silently.
 Rerunning with the same --work resumes (each run folder is a resumable reconstruction);
 use a new --work for fresh timings.
@@ -33,7 +35,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipelines import reconstruct  # noqa: E402
 from pipelines.evaluation import evaluate_trajectory_files  # noqa: E402
+from pipelines.evaluation.trajectory import absolute_trajectory_error  # noqa: E402
 from pipelines.io_formats import read_camera_poses_log  # noqa: E402
+from pipelines.reconstruction.fragments import fragment_poses  # noqa: E402
 from pipelines.reconstruction.geometry_files import read_pose_graph  # noqa: E402
 from pipelines.reconstruction.odometry import transform_deviation  # noqa: E402
 from pipelines.reconstruction.pipeline import GLOBAL_POSE_GRAPH_OPTIMIZED  # noqa: E402
@@ -85,6 +89,23 @@ def wrong_loop_closures(out: Path, gt: Path, fragments: list[int],
     return wrong
 
 
+def stage1_floor(out: Path, gt: Path, n_fragments: int,
+                 frames_per_fragment: int) -> float | None:
+    """ATE RMSE (m) over all frames with each fragment's trajectory aligned on its own
+    (fragments of fewer than 3 frames, which a rigid alignment cannot pin, left out); None if
+    no fragment has 3 frames."""
+    camera_to_world = read_camera_poses_log(gt)
+    errors = []
+    for fragment in range(n_fragments):
+        start = fragment * frames_per_fragment
+        inner = fragment_poses(out, fragment)
+        if len(inner) < 3:
+            continue
+        errors.append(absolute_trajectory_error(
+            inner, camera_to_world[start:start + len(inner)]).errors)
+    return float(np.sqrt(np.mean(np.concatenate(errors) ** 2))) if errors else None
+
+
 def run_backend(sequence: Path, gt: Path, backend: str, config: dict, work: Path,
                 repeats: int) -> dict:
     """Reconstruct `sequence` `repeats` times with `backend`; ATE and median stage times."""
@@ -107,11 +128,13 @@ def run_backend(sequence: Path, gt: Path, backend: str, config: dict, work: Path
     ate = evaluate_trajectory_files(out / "scene" / "trajectory.log", gt,
                                     config.get("frame_rate", 30.0))
     registration = report["stages"]["registration"]
+    rgbd = report["input_kind"] == "rgbd"
     wrong = (wrong_loop_closures(out, gt, registration["fragments_in_graph"],
-                                 config["n_frames_per_fragment"])
-             if report["input_kind"] == "rgbd" else None)
+                                 config["n_frames_per_fragment"]) if rgbd else None)
+    floor = (stage1_floor(out, gt, report["stages"]["fragments"]["fragments"],
+                          config["n_frames_per_fragment"]) if rgbd else None)
     return {"ate_rmse": ate.ate_rmse, "ate_max": ate.summary["max"],
-            "frames": ate.summary["frames"],
+            "frames": ate.summary["frames"], "ate_stage1_floor": floor,
             "seconds": {k: statistics.median(v) for k, v in timings.items() if v},
             "loop_closures_kept": registration["loop_closures_kept"],
             "loop_closures_rejected": registration["loop_closures_rejected"],
@@ -125,19 +148,21 @@ def run_backend(sequence: Path, gt: Path, backend: str, config: dict, work: Path
 def markdown(results: dict) -> str:
     """Rows: sequence x back-end; ATE, stage times (s), loop closures kept/rejected/pruned/
     discovered in refinement and wrong after the first optimisation."""
-    lines = ["| sequence | back-end | frames | ATE RMSE (m) | ATE max (m) | "
+    lines = ["| sequence | back-end | frames | ATE RMSE (m) | ATE max (m) | stage-1 floor (m) | "
              + " | ".join(f"{s} (s)" for s in STAGES) + " | loops kept/rej/pruned/found | wrong |",
-             "|" + "---|" * (8 + len(STAGES))]
+             "|" + "---|" * (9 + len(STAGES))]
     for sequence, rows in results.items():
         for backend, row in rows.items():
             if "unavailable" in row:
                 lines.append(f"| {sequence} | {backend} | - | unavailable: "
-                             f"{row['unavailable']} |" + " |" * (2 + len(STAGES)))
+                             f"{row['unavailable']} |" + " |" * (3 + len(STAGES)))
                 continue
             times = " | ".join(f"{row['seconds'].get(s, 0.0):.1f}" for s in STAGES)
             wrong = row["loop_closures_wrong_after_optimization"]
+            floor = row.get("ate_stage1_floor")
             lines.append(f"| {sequence} | {backend} | {row['frames']} | {row['ate_rmse']:.4f} | "
-                         f"{row['ate_max']:.4f} | {times} | {row['loop_closures_kept']}/"
+                         f"{row['ate_max']:.4f} | {'-' if floor is None else f'{floor:.4f}'} | "
+                         f"{times} | {row['loop_closures_kept']}/"
                          f"{row['loop_closures_rejected']}/{row['loop_closures_pruned']}/"
                          f"{row['loop_closures_discovered']} | "
                          f"{'-' if wrong is None else wrong} |")

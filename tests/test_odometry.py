@@ -11,7 +11,8 @@ from scipy.spatial.transform import Rotation
 from pipelines.io_formats import read_camera_poses_log
 from pipelines.reconstruction.config import load_config
 from pipelines.reconstruction.inputs import discover_rgbd_sequence
-from pipelines.reconstruction.odometry import CheckedOdometry, transform_deviation
+from pipelines.reconstruction.odometry import CheckedOdometry, read_rgbd_image, transform_deviation
+from pipelines.reconstruction.photometric import photometric_residual
 
 FRAMES = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "rgbd_frames"
 pytestmark = pytest.mark.skipif(not FRAMES.is_dir(), reason="../shared/data/rgbd_frames absent")
@@ -53,6 +54,43 @@ def test_sliding_odometry_is_replaced_by_depth_icp(monkeypatch):
             assert information[3, 3] > 1000      # a geometric information matrix, not the stub's
         else:
             np.testing.assert_allclose(transformation, slid, atol=1e-6)
+
+
+def _shifted(transformation, offset):
+    moved = transformation.copy()
+    moved[:3, 3] += offset
+    return moved
+
+
+def test_photometric_residual_is_lowest_at_the_given_pose():
+    """On the real frames the given relative pose explains the intensities better than the
+    same pose 3 cm off in any axis; a motion that moves every pixel out of view is inf."""
+    odometry, poses = _setup()
+    config = odometry.config
+    images = (read_rgbd_image(odometry.sequence, 0, config),
+              read_rgbd_image(odometry.sequence, 1, config))
+    truth = _relative(poses, 0, 1)
+
+    def residual(transformation):
+        return photometric_residual(*images, odometry.sequence.intrinsic, transformation,
+                                    config["depth_diff_max"])
+    at_truth = residual(truth)
+    assert 0 < at_truth < 0.1
+    for axis in range(3):
+        offset = np.zeros(3)
+        offset[axis] = 0.03
+        assert residual(_shifted(truth, offset)) > at_truth * 1.1
+    assert residual(_shifted(truth, [0.0, 0.0, -50.0])) == float("inf")
+
+
+def test_colour_keeps_odometry_over_a_sliding_icp_result():
+    """Where ICP slid away from a right odometry result, colour sides with the odometry;
+    where the odometry slid, with ICP."""
+    odometry, poses = _setup()
+    truth = _relative(poses, 0, 1)
+    slid = _shifted(truth, [0.05, 0.0, 0.0])
+    assert odometry._colour_prefers(0, 1, truth, slid)
+    assert not odometry._colour_prefers(0, 1, slid, truth)
 
 
 def test_transform_deviation_counts_translation_and_rotation():

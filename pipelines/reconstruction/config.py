@@ -24,7 +24,8 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "depth_max": 3.0,                 # metres; deeper pixels are ignored
     "depth_diff_max": 0.07,           # odometry correspondence depth gap, metres
     "odometry_icp_max_deviation": 0.02,  # (new) depth ICP replaces RGB-D odometry that
-                                      # disagrees with it by more (metres at 1 m); 0: off
+                                      # disagrees with it by more (metres at 1 m) unless
+                                      # colour prefers the odometry; 0: off
     "odometry_degenerate_eigenvalue": 0.005,  # (new) motion directions whose point-to-plane
                                       # information per point is lower (mean squared residual
                                       # per metre / radian of motion) are taken from the

@@ -64,6 +64,7 @@ def make_fragment_pose_graph(sequence: RGBDSequence, frames: range,
                                                           information, uncertain=True))
     stats = {"frames": len(frames), "odometry_failures": failures,
              "odometry_replaced_by_icp": rgbd_odometry.replaced,
+             "odometry_icp_overruled_by_colour": rgbd_odometry.icp_overruled,
              "odometry_degenerate": rgbd_odometry.degenerate,
              "keyframe_loop_closures_degenerate": rgbd_odometry.degenerate_rejected,
              "keyframe_loop_closures": count_loop_closures(pose_graph)}

@@ -4,10 +4,14 @@ On views dominated by large plain walls with quantised depth, the hybrid (photom
 geometric) odometry can slide 5-8 cm per frame for ~1 cm of true motion, even when started
 at the true motion (measured on the synthetic generator's sequences), and a fragment fused
 with such a chain is bent beyond repair by later stages. Point-to-plane ICP on the two depth
-clouds, started from the odometry estimate, is within ~0.6 cm there (2 cm voxels). So each odometry
-result is refined by that ICP; where the two disagree by more than
-`odometry_icp_max_deviation` the ICP result (and its geometric information matrix) replaces
-it, else the odometry result is kept (it is the better one when both agree: it also uses colour).
+clouds, started from the odometry estimate, is within ~0.6 cm there (2 cm voxels). So each
+odometry result is refined by that ICP. Where the two disagree by more than
+`odometry_icp_max_deviation`, colour referees (`photometric.py`): the ICP result (and its
+geometric information matrix) replaces the odometry result only if its photometric residual
+is not higher, since ICP slides too where the depth leaves a motion weakly held: on three
+held-out sequences (2997 consecutive pairs, `bench/odometry_check.py`) the two disagreed on
+64 pairs, ICP by up to 9 cm, and colour picked the better one on 56 of them. Where they
+agree the odometry result is kept (it also uses colour).
 Last, in motion directions the depth geometry does not constrain (point-to-plane information
 per correspondence below `odometry_degenerate_eigenvalue`, see `degeneracy.py`), a plain wall
 lets both estimates slide: between consecutive frames the result takes the initial motion
@@ -25,6 +29,7 @@ from ..evaluation.pairs import rotation_error_degrees, translation_error
 from .degeneracy import keep_initial_in_weak_directions, point_to_plane_information, weak_directions
 from .inputs import RGBDSequence, read_frame
 from .numerics import quantize_information, quantize_transform
+from .photometric import photometric_residual
 
 reg = o3d.pipelines.registration
 odometry = o3d.pipelines.odometry
@@ -72,6 +77,7 @@ class CheckedOdometry:
         self.sequence, self.config = sequence, config
         self._clouds: dict[int, o3d.geometry.PointCloud] = {}
         self.replaced = 0    # results where depth ICP replaced the RGB-D odometry
+        self.icp_overruled = 0  # disagreements where colour kept the RGB-D odometry
         self.degenerate = 0  # results with motion directions taken from the initial motion
         self.degenerate_rejected = 0  # degenerate results without a motion prior: failures
 
@@ -124,11 +130,25 @@ class CheckedOdometry:
                                       reg.TransformationEstimationPointToPlane(),
                                       reg.ICPConvergenceCriteria(max_iteration=ICP_ITERATIONS))
         refined = np.asarray(result.transformation)
-        if result.fitness > 0 and transform_deviation(refined, transformation) > max_deviation:
-            self.replaced += 1
-            return refined, np.asarray(reg.get_information_matrix_from_point_clouds(
-                src, tgt, distance, refined))
-        return transformation, information
+        if result.fitness == 0 or transform_deviation(refined, transformation) <= max_deviation:
+            return transformation, information
+        if self._colour_prefers(source, target, transformation, refined):
+            self.icp_overruled += 1
+            return transformation, information
+        self.replaced += 1
+        return refined, np.asarray(reg.get_information_matrix_from_point_clouds(
+            src, tgt, distance, refined))
+
+    def _colour_prefers(self, source: int, target: int, odometry_result: np.ndarray,
+                        icp_result: np.ndarray) -> bool:
+        """Whether the odometry result's photometric residual is lower than ICP's (ties go
+        to ICP, as on images without texture)."""
+        images = (read_rgbd_image(self.sequence, source, self.config),
+                  read_rgbd_image(self.sequence, target, self.config))
+        residual = [photometric_residual(*images, self.sequence.intrinsic, candidate,
+                                         self.config["depth_diff_max"])
+                    for candidate in (odometry_result, icp_result)]
+        return residual[0] < residual[1]
 
     def _weak_directions(self, source: int, target: int, transformation: np.ndarray
                          ) -> np.ndarray:

@@ -44,7 +44,7 @@ PAIR_CACHE = "cache/pairs"
 # Part of every stage key: bumped when a stage's results change for the same settings
 # (a stage's key chains into all later stages, so those are redone too).
 PIPELINE_VERSION = "2"
-STAGE_VERSIONS = {"registration": 4}
+STAGE_VERSIONS = {"fragments": 2, "registration": 4}
 
 # The config keys each stage's result depends on (its resume key hashes them).
 STAGE_SETTINGS = {
@@ -147,6 +147,8 @@ def make_fragments(run: _Run) -> dict[str, Any]:
     return {"fragments": len(ranges), "frames": len(sequence),
             "odometry_failures": sum(s["odometry_failures"] for s in stats),
             "odometry_replaced_by_icp": sum(s["odometry_replaced_by_icp"] for s in stats),
+            "odometry_icp_overruled_by_colour": sum(s["odometry_icp_overruled_by_colour"]
+                                                    for s in stats),
             "odometry_degenerate": sum(s["odometry_degenerate"] for s in stats),
             "keyframe_loop_closures_degenerate": sum(s["keyframe_loop_closures_degenerate"]
                                                      for s in stats),
