@@ -10,8 +10,9 @@ loop closures that survived the first optimisation are wrong against the ground 
 (relative pose off by more than WRONG_LOOP_CLOSURE m at 1 m), the stage-1 floor (the ATE
 left if every fragment were placed perfectly: each fragment's own trajectory rigidly aligned
 to the ground truth on its own, so only its odometry drift remains; the same for every
-back-end), and whether geotransformer beat both classical back-ends. Back-ends that cannot run here (e.g.
-geotransformer without weights) are reported as unavailable, not skipped silently.
+back-end), and whether geotransformer beat both classical back-ends. Back-ends that cannot
+run here (e.g. geotransformer without weights) are reported as unavailable, not skipped
+silently.
 Rerunning with the same --work resumes (each run folder is a resumable reconstruction);
 use a new --work for fresh timings.
 
