@@ -28,11 +28,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pipelines.io_formats import read_camera_poses_log  # noqa: E402
 from pipelines.reconstruction.config import load_config  # noqa: E402
 from pipelines.reconstruction.inputs import discover_rgbd_sequence  # noqa: E402
-from pipelines.reconstruction.odometry import (ICP_DISTANCE_VOXELS, ICP_ITERATIONS,  # noqa: E402
-                                               CHECK_VOXEL, CheckedOdometry,
-                                               transform_deviation)
+from pipelines.reconstruction.odometry import CheckedOdometry, transform_deviation  # noqa: E402
 
-reg = o3d.pipelines.registration
 RULES = ("rgbd", "icp", "icp-wins", "colour-referee")
 
 
@@ -51,12 +48,11 @@ def pair_errors(sequence_folder: Path, gt_name: str, limit: int | None) -> dict[
         success, rgbd, _ = odometry.rgbd(source, target, np.identity(4))
         if not success:
             continue
-        icp = np.asarray(reg.registration_icp(
-            odometry._cloud(source), odometry._cloud(target), ICP_DISTANCE_VOXELS * CHECK_VOXEL,
-            rgbd, reg.TransformationEstimationPointToPlane(),
-            reg.ICPConvergenceCriteria(max_iteration=ICP_ITERATIONS)).transformation)
+        icp = odometry.depth_icp(source, target, rgbd)
+        if icp is None:   # no depth correspondence: the check keeps the odometry result
+            icp = rgbd
         disagree = transform_deviation(icp, rgbd) > config["odometry_icp_max_deviation"]
-        colour_keeps_rgbd = disagree and odometry._colour_prefers(source, target, rgbd, icp)
+        colour_keeps_rgbd = disagree and odometry.colour_prefers(source, target, rgbd, icp)
         errors = [transform_deviation(rgbd, truth), transform_deviation(icp, truth)]
         rows.append((errors[0], errors[1], errors[int(disagree)],
                      errors[0] if colour_keeps_rgbd or not disagree else errors[1], disagree,

@@ -89,8 +89,8 @@ def test_colour_keeps_odometry_over_a_sliding_icp_result():
     odometry, poses = _setup()
     truth = _relative(poses, 0, 1)
     slid = _shifted(truth, [0.05, 0.0, 0.0])
-    assert odometry._colour_prefers(0, 1, truth, slid)
-    assert not odometry._colour_prefers(0, 1, slid, truth)
+    assert odometry.colour_prefers(0, 1, truth, slid)
+    assert not odometry.colour_prefers(0, 1, slid, truth)
 
 
 def test_transform_deviation_counts_translation_and_rotation():

@@ -124,22 +124,27 @@ class CheckedOdometry:
         max_deviation = self.config["odometry_icp_max_deviation"]
         if max_deviation == 0:
             return transformation, information
-        src, tgt = self._cloud(source), self._cloud(target)
-        distance = ICP_DISTANCE_VOXELS * CHECK_VOXEL
-        result = reg.registration_icp(src, tgt, distance, transformation,
-                                      reg.TransformationEstimationPointToPlane(),
-                                      reg.ICPConvergenceCriteria(max_iteration=ICP_ITERATIONS))
-        refined = np.asarray(result.transformation)
-        if result.fitness == 0 or transform_deviation(refined, transformation) <= max_deviation:
+        refined = self.depth_icp(source, target, transformation)
+        if refined is None or transform_deviation(refined, transformation) <= max_deviation:
             return transformation, information
-        if self._colour_prefers(source, target, transformation, refined):
+        if self.colour_prefers(source, target, transformation, refined):
             self.icp_overruled += 1
             return transformation, information
         self.replaced += 1
         return refined, np.asarray(reg.get_information_matrix_from_point_clouds(
-            src, tgt, distance, refined))
+            self._cloud(source), self._cloud(target), ICP_DISTANCE_VOXELS * CHECK_VOXEL,
+            refined))
 
-    def _colour_prefers(self, source: int, target: int, odometry_result: np.ndarray,
+    def depth_icp(self, source: int, target: int, init: np.ndarray) -> np.ndarray | None:
+        """Point-to-plane ICP of the two depth clouds from `init` (source -> target), or None
+        where no point corresponds."""
+        result = reg.registration_icp(self._cloud(source), self._cloud(target),
+                                      ICP_DISTANCE_VOXELS * CHECK_VOXEL, init,
+                                      reg.TransformationEstimationPointToPlane(),
+                                      reg.ICPConvergenceCriteria(max_iteration=ICP_ITERATIONS))
+        return np.asarray(result.transformation) if result.fitness > 0 else None
+
+    def colour_prefers(self, source: int, target: int, odometry_result: np.ndarray,
                         icp_result: np.ndarray) -> bool:
         """Whether the odometry result's photometric residual is lower than ICP's (ties go
         to ICP, as on images without texture)."""
