@@ -24,15 +24,15 @@ import open3d as o3d
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from o3d_geotr.baselines import downsample_with_normals  # noqa: E402
 from pipelines.io_formats import read_camera_poses_log  # noqa: E402
 from pipelines.reconstruction.config import load_config  # noqa: E402
 from pipelines.reconstruction.inputs import read_fragment  # noqa: E402
 from pipelines.reconstruction.odometry import transform_deviation  # noqa: E402
 from pipelines.reconstruction.pair_cache import PairCache  # noqa: E402
 from pipelines.reconstruction.pipeline import PAIR_CACHE, REPORT  # noqa: E402
-from pipelines.reconstruction.registration import register_loop_closure_pair  # noqa: E402
-from multiway import WRONG_LOOP_CLOSURE  # noqa: E402  (bench/, the script's folder)
+from pipelines.reconstruction.registration import (  # noqa: E402
+    register_loop_closure_pair, verification_clouds)
+from multiway import WRONG_LOOP_CLOSURE, fragment_truth  # noqa: E402  (bench/, this folder)
 
 # metres at 1 m (see transform_deviation); accurate is what bench/multiway.py does not
 # count as wrong
@@ -45,14 +45,14 @@ def score_run(run: Path, camera_to_world: list[np.ndarray], overrides: dict) -> 
     config = load_config(None, {**report["config"], **overrides})
     paths = sorted((run / "fragments").glob("fragment_[0-9][0-9][0-9].ply"))
     clouds = [read_fragment(path) for path in paths]
-    verification = [downsample_with_normals(cloud, config["voxel_size"]) for cloud in clouds]
+    verification = verification_clouds(clouds, config["voxel_size"])
     cache = PairCache(run / PAIR_CACHE)
     step = config["n_frames_per_fragment"]
     rows = []
     for s in range(len(paths)):
         for t in range(s + 2, len(paths)):
             edge = register_loop_closure_pair(paths, clouds, verification, s, t, config, cache)
-            truth = np.linalg.inv(camera_to_world[t * step]) @ camera_to_world[s * step]
+            truth = fragment_truth(camera_to_world, s, t, step)
             rows.append({"pair": (s, t), "kept": edge["kept"], "overlap": edge["overlap"],
                          "deviation": transform_deviation(edge["transformation"], truth)})
     return rows

@@ -74,17 +74,25 @@ def share_fragments(done: Path, fresh: Path) -> None:
         shutil.copy(record, fresh / STATE_FOLDER / record.name)
 
 
+def fragment_truth(camera_to_world: list[np.ndarray], s: int, t: int,
+                   frames_per_fragment: int) -> np.ndarray:
+    """Ground-truth fragment s -> fragment t transformation (a fragment's frame is its first
+    camera's)."""
+    return (np.linalg.inv(camera_to_world[t * frames_per_fragment])
+            @ camera_to_world[s * frames_per_fragment])
+
+
 def wrong_loop_closures(out: Path, gt: Path, fragments: list[int],
                         frames_per_fragment: int) -> int:
     """Loop closures kept by the first optimisation whose relative pose is off the ground
-    truth by more than WRONG_LOOP_CLOSURE (a fragment's frame is its first camera's)."""
+    truth by more than WRONG_LOOP_CLOSURE."""
     camera_to_world = read_camera_poses_log(gt)
-    first_camera = [camera_to_world[f * frames_per_fragment] for f in fragments]
     wrong = 0
     for edge in read_pose_graph(out / GLOBAL_POSE_GRAPH_OPTIMIZED).edges:
         s, t = edge.source_node_id, edge.target_node_id
         if edge.uncertain:
-            truth = np.linalg.inv(first_camera[t]) @ first_camera[s]
+            truth = fragment_truth(camera_to_world, fragments[s], fragments[t],
+                                   frames_per_fragment)
             wrong += int(transform_deviation(np.asarray(edge.transformation), truth)
                          > WRONG_LOOP_CLOSURE)
     return wrong

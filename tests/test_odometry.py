@@ -67,8 +67,8 @@ def test_photometric_residual_is_lowest_at_the_given_pose():
     same pose 3 cm off in any axis; a motion that moves every pixel out of view is inf."""
     odometry, poses = _setup()
     config = odometry.config
-    images = (read_rgbd_image(odometry.sequence, 0, config),
-              read_rgbd_image(odometry.sequence, 1, config))
+    images = (read_rgbd_image(odometry.sequence, 0),
+              read_rgbd_image(odometry.sequence, 1))
     truth = _relative(poses, 0, 1)
 
     def residual(transformation):

@@ -97,6 +97,8 @@ def test_outputs_and_report(run):
     assert registration["odometry_edges"] == 2 and registration["loop_closure_candidates"] == 1
     assert registration["loop_closures_kept"] + registration["loop_closures_rejected"] == 1
     assert all("seconds" in stage for stage in on_disk["stages"].values())
+    # depth_max "auto" (the default): these frames fit in Open3D's 3 m, which the report states
+    assert on_disk["depth_max_auto"] and on_disk["config"]["depth_max"] == 3.0
 
 
 def test_rerun_resumes_everything(run, tmp_path):

@@ -13,6 +13,7 @@ from click.testing import CliRunner
 from cli import main
 from pipelines import reconstruct
 from pipelines.reconstruction.config import DEFAULT_CONFIG, load_config
+from pipelines.reconstruction.depth_range import auto_depth_max, sample_frame_indices
 from pipelines.reconstruction.inputs import FragmentSet, RGBDSequence, discover_input
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
@@ -173,6 +174,11 @@ def test_config_defaults_aliases_and_errors(tmp_path):
         load_config(None, {"n_frames_per_fragment": 0})
     with pytest.raises(ValueError, match="discover_loop_closures.*true or false"):
         load_config(None, {"discover_loop_closures": "yes"})
+    for depth_max in ("far", -1.0):
+        with pytest.raises(ValueError, match="depth_max.*positive number of metres or \"auto\""):
+            load_config(None, {"depth_max": depth_max})
+    with pytest.raises(ValueError, match="depth_min 3.5 must be a number >= 0 and below depth_max"):
+        load_config(None, {"depth_min": 3.5, "depth_max": 3.0})
     path.write_text("{not json")
     with pytest.raises(ValueError, match="not valid JSON"):
         load_config(path)
@@ -196,3 +202,32 @@ def test_cli_bad_input_is_one_line_and_exit_code_2(frames, tmp_path):
     lines = result.output.strip().splitlines()
     assert len(lines) == 1 and "00001.jpg" in lines[0] and lines[0].startswith("Error:")
     assert not (tmp_path / "out").exists()
+
+
+def test_auto_depth_max_keeps_most_depth_within_open3d_and_sensor_range():
+    """"auto" cuts where 80 % of the valid depth lies, never nearer than Open3D's 3 m nor
+    beyond 4 m; pixels at or below depth_min (0: no reading) do not count."""
+    near_room = [np.linspace(1.0, 2.0, 1000)]
+    assert auto_depth_max(near_room, 0.3) == 3.0
+    large_room = [np.r_[np.full(700, 2.0), np.full(300, 3.5)], np.zeros(5000)]
+    assert auto_depth_max(large_room, 0.3) == 3.5
+    assert auto_depth_max([np.linspace(1.0, 6.0, 1000)], 0.3) == 4.0
+    assert auto_depth_max([np.zeros(10)], 0.3) == 3.0
+    assert sample_frame_indices(5) == [0, 1, 2, 3, 4]
+    spread = sample_frame_indices(1000)
+    assert len(spread) == 50 and spread[0] == 0 and spread[-1] == 999
+
+
+@needs_frames
+def test_auto_depth_max_follows_the_sequence_and_a_set_value_wins(frames):
+    """The real frames fit in 3 m; the same frames 1.6x deeper (a larger room) get the cut that
+    keeps 80 % of their depth; a depth_max in the config is used as given."""
+    assert discover_input(frames, load_config()).depth_max == 3.0
+    deeper = []
+    for path in sorted((frames / "depth").glob("*.png")):
+        depth = (np.asarray(o3d.io.read_image(str(path))).astype(np.float64) * 1.6)
+        o3d.io.write_image(str(path), o3d.geometry.Image(depth.astype(np.uint16)))
+        deeper.append(depth.astype(np.uint16) / 1000.0)
+    chosen = discover_input(frames, load_config()).depth_max
+    assert 3.0 < chosen < 4.0 and chosen == auto_depth_max(deeper, 0.3)
+    assert discover_input(frames, load_config(None, {"depth_max": 3.2})).depth_max == 3.2

@@ -29,7 +29,8 @@ class InputError(click.ClickException):
 @click.option("--voxel-size", type=float, help="Registration voxel, metres [voxel_size].")
 @click.option("--n-frames-per-fragment", type=int, help="[n_frames_per_fragment]")
 @click.option("--depth-scale", type=float, help="Depth units per metre [depth_scale].")
-@click.option("--depth-max", type=float, help="Metres [depth_max].")
+@click.option("--depth-max", type=float,
+              help="Metres [depth_max; default auto: where 80 % of the depth lies, 3-4 m].")
 @click.option("--seed", type=int, help="[seed]")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def reconstruct_command(input: Path | None, out: Path, config_path: Path | None,

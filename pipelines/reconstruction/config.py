@@ -21,7 +21,10 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "path_intrinsic": "",             # "" -> <input>/camera_intrinsic.json, else PrimeSense default
     "depth_scale": 1000.0,            # depth units per metre (1000: millimetre PNGs)
     "depth_min": 0.3,                 # metres
-    "depth_max": 3.0,                 # metres; deeper pixels are ignored
+    "depth_max": "auto",              # metres; deeper pixels are ignored. "auto" (new
+                                      # default): the depth under which 80 % of the
+                                      # sequence's depth lies, within [3, 4] m (Open3D: 3.0;
+                                      # depth_range.py)
     "depth_diff_max": 0.07,           # odometry correspondence depth gap, metres
     "odometry_icp_max_deviation": 0.02,  # (new) depth ICP replaces RGB-D odometry that
                                       # disagrees with it by more (metres at 1 m) unless
@@ -101,7 +104,12 @@ def validate_config(config: Mapping[str, Any]) -> dict[str, Any]:
                          "strings (file paths, or \"\" for the default)")
     if merged["icp_method"] not in ICP_METHODS:
         raise ValueError(f"icp_method {merged['icp_method']!r} is not one of {list(ICP_METHODS)}")
-    _check_positive(merged, ("depth_scale", "depth_max", "depth_diff_max", "frame_rate",
+    depth_max = merged["depth_max"]   # "auto": depth_range.py chooses it per sequence
+    if depth_max != "auto" and (isinstance(depth_max, bool) or not isinstance(
+            depth_max, (int, float)) or depth_max <= 0):
+        raise ValueError(f"config key 'depth_max' must be a positive number of metres or "
+                         f"\"auto\", got {depth_max!r}")
+    _check_positive(merged, ("depth_scale", "depth_diff_max", "frame_rate",
                              "n_frames_per_fragment", "n_keyframes_per_n_frame",
                              "tsdf_cubic_size", "sdf_trunc", "block_count", "voxel_size",
                              "ransac_max_iteration",
@@ -119,9 +127,11 @@ def validate_config(config: Mapping[str, Any]) -> dict[str, Any]:
     if not isinstance(merged["discover_loop_closures"], bool):
         raise ValueError("config key 'discover_loop_closures' must be true or false, got "
                          f"{merged['discover_loop_closures']!r}")
-    if not 0 <= merged["depth_min"] < merged["depth_max"]:
-        raise ValueError(f"depth_min {merged['depth_min']} must be >= 0 and below depth_max "
-                         f"{merged['depth_max']}")
+    depth_min = merged["depth_min"]
+    if not (isinstance(depth_min, (int, float)) and 0 <= depth_min
+            and (depth_max == "auto" or depth_min < depth_max)):
+        raise ValueError(f"depth_min {depth_min!r} must be a number >= 0 and below depth_max "
+                         f"{depth_max!r}")
     for key in ("min_overlap_ratio", "edge_prune_threshold", "ransac_confidence"):
         if not 0 <= merged[key] <= 1:
             raise ValueError(f"config key {key!r} must lie in [0, 1], got {merged[key]!r}")

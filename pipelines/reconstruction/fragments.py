@@ -91,7 +91,7 @@ def make_fragment(sequence: RGBDSequence, fragment_id: int, frames: range,
                                     config["preference_loop_closure_odometry"],
                                     config["edge_prune_threshold"])
     write_pose_graph(out / FRAGMENT_POSE_GRAPH_OPTIMIZED.format(fragment_id), optimized)
-    volume = TSDFVolume(config, sequence.intrinsic)
+    volume = TSDFVolume(config, sequence)
     integrate_frames(sequence, frames, [node.pose for node in optimized.nodes], config, volume,
                      on_frame)
     cloud = volume.extract_point_cloud()

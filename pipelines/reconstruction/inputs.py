@@ -18,14 +18,15 @@ from typing import Any, Mapping
 import numpy as np
 import open3d as o3d
 
+from .depth_range import auto_depth_max, sample_frame_indices
+
 COLOR_FOLDERS = ("color", "image", "rgb")
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 IMAGE_SIGNATURES = (b"\x89PNG\r\n\x1a\n", b"\xff\xd8\xff")
 # Median depth of the first frame must fall here (metres) for the depth scale to be plausible.
 PLAUSIBLE_MEDIAN_DEPTH = (0.2, 15.0)
-# Warn when more of the first view than this lies beyond depth_max. The warning suggests a
-# value: on the held-out l_shape sequence (74 % of its first view beyond 3 m) depth_max 4 m
-# cut FPFH + RANSAC's multiway ATE from 18.2 to 13.5 mm (BENCHMARKS.md, session 11).
+# Warn when more of the first view than this lies beyond depth_max (set, or chosen by "auto"
+# for the whole sequence); the warning suggests a value for this view.
 FAR_DEPTH_SHARE = 0.5
 LAYOUT_HELP = ("expected an RGB-D folder (color/ or image/ with depth/, JPEG/PNG, optional "
                "camera_intrinsic.json) or a folder of fragment point clouds (*.ply)")
@@ -41,6 +42,7 @@ class RGBDSequence:
     intrinsic: o3d.camera.PinholeCameraIntrinsic
     intrinsic_source: str
     depth_scale: float
+    depth_max: float       # metres: the config's, or the one "auto" chose (depth_range.py)
 
     def __len__(self) -> int:
         return len(self.color_files)
@@ -159,7 +161,21 @@ def read_frame(sequence: RGBDSequence, index: int) -> tuple[o3d.geometry.Image,
     return color, depth
 
 
-def _check_depth_scale(sequence: RGBDSequence, config: Mapping[str, Any]) -> None:
+def _depth_max(depth_files: tuple[Path, ...], depth_scale: float,
+               config: Mapping[str, Any]) -> float:
+    """The config's depth_max, or for "auto" the one chosen from sampled frames."""
+    if config["depth_max"] != "auto":
+        return float(config["depth_max"])
+    depths = [np.asarray(read_depth(depth_files[i])) / depth_scale
+              for i in sample_frame_indices(len(depth_files))]
+    chosen = auto_depth_max(depths, config["depth_min"])
+    if config["depth_min"] >= chosen:
+        raise ValueError(f"depth_min {config['depth_min']} must be below depth_max (auto chose "
+                         f"{chosen} m); lower depth_min or set depth_max")
+    return chosen
+
+
+def _check_depth_scale(sequence: RGBDSequence) -> None:
     depth_path = sequence.depth_files[0]
     _, depth = read_frame(sequence, 0)
     values = np.asarray(depth)
@@ -175,10 +191,10 @@ def _check_depth_scale(sequence: RGBDSequence, config: Mapping[str, Any]) -> Non
                          f"{sequence.depth_scale:g}; expected {low}-{high} m for an indoor RGB-D "
                          "scan. Set depth_scale to the depth units per metre (1000 for "
                          "millimetre PNGs, 5000 for TUM)")
-    beyond = float(np.mean(metres > config["depth_max"]))
+    beyond = float(np.mean(metres > sequence.depth_max))
     if beyond > FAR_DEPTH_SHARE:   # plausible units, far view: odometry and fusion lose it
         warnings.warn(f"{depth_path}: {beyond:.0%} of its depth is beyond depth_max "
-                      f"{config['depth_max']} m and ignored by odometry and fusion; for a large "
+                      f"{sequence.depth_max} m and ignored by odometry and fusion; for a large "
                       f"room raise depth_max, e.g. to {np.percentile(metres, 90):.1f} m (90 % "
                       "of this view), within your sensor's reliable range", stacklevel=2)
 
@@ -197,9 +213,10 @@ def discover_rgbd_sequence(root: str | Path, config: Mapping[str, Any]) -> RGBDS
     for path in color_files + depth_files:
         _check_signature(path)
     intrinsic, source = _read_intrinsic(root, config)
-    sequence = RGBDSequence(root, color_files, depth_files, intrinsic, source,
-                            float(config["depth_scale"]))
-    _check_depth_scale(sequence, config)
+    depth_scale = float(config["depth_scale"])
+    sequence = RGBDSequence(root, color_files, depth_files, intrinsic, source, depth_scale,
+                            _depth_max(depth_files, depth_scale, config))
+    _check_depth_scale(sequence)
     return sequence
 
 

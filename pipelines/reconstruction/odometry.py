@@ -20,7 +20,7 @@ since a slid one that the line process cannot tell from a true one pulls the who
 """
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import Any, Callable, Mapping
 
 import numpy as np
 import open3d as o3d
@@ -42,26 +42,36 @@ ICP_DISTANCE_VOXELS = 2.5
 ICP_ITERATIONS = 30
 # Depth clouds kept: a whole default fragment (100 frames), so keyframe pairs reuse them too.
 CLOUD_CACHE_SIZE = 100
+# RGB-D images kept: consecutive pairs share a frame, and the colour check rereads both.
+IMAGE_CACHE_SIZE = 4
 
 
-def read_rgbd_image(sequence: RGBDSequence, index: int,
-                    config: Mapping[str, Any]) -> o3d.geometry.RGBDImage:
+def read_rgbd_image(sequence: RGBDSequence, index: int) -> o3d.geometry.RGBDImage:
     """Frame `index` as an intensity RGBDImage for odometry (depth in metres, truncated)."""
     color, depth = read_frame(sequence, index)
     return o3d.geometry.RGBDImage.create_from_color_and_depth(
-        color, depth, depth_scale=sequence.depth_scale, depth_trunc=config["depth_max"],
+        color, depth, depth_scale=sequence.depth_scale, depth_trunc=sequence.depth_max,
         convert_rgb_to_intensity=True)
 
 
-def depth_cloud(sequence: RGBDSequence, index: int, config: Mapping[str, Any]) -> o3d.geometry.PointCloud:
+def depth_cloud(sequence: RGBDSequence, index: int) -> o3d.geometry.PointCloud:
     """Frame `index`'s depth as a voxelised point cloud with normals (camera frame)."""
     _, depth = read_frame(sequence, index)
     cloud = o3d.geometry.PointCloud.create_from_depth_image(
-        depth, sequence.intrinsic, depth_scale=sequence.depth_scale, depth_trunc=config["depth_max"])
+        depth, sequence.intrinsic, depth_scale=sequence.depth_scale, depth_trunc=sequence.depth_max)
     cloud = cloud.voxel_down_sample(CHECK_VOXEL)
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
         radius=NORMAL_RADIUS_VOXELS * CHECK_VOXEL, max_nn=30))
     return cloud
+
+
+def _cached(cache: dict[int, Any], index: int, size: int, make: Callable[[], Any]) -> Any:
+    """cache[index], made on a miss; frames come in order, so the lowest index goes first."""
+    if index not in cache:
+        if len(cache) >= size:
+            cache.pop(min(cache))
+        cache[index] = make()
+    return cache[index]
 
 
 def transform_deviation(a: np.ndarray, b: np.ndarray, radius: float = 1.0) -> float:
@@ -76,27 +86,27 @@ class CheckedOdometry:
     def __init__(self, sequence: RGBDSequence, config: Mapping[str, Any]):
         self.sequence, self.config = sequence, config
         self._clouds: dict[int, o3d.geometry.PointCloud] = {}
+        self._images: dict[int, o3d.geometry.RGBDImage] = {}
         self.replaced = 0    # results where depth ICP replaced the RGB-D odometry
         self.icp_overruled = 0  # disagreements where colour kept the RGB-D odometry
         self.degenerate = 0  # results with motion directions taken from the initial motion
         self.degenerate_rejected = 0  # degenerate results without a motion prior: failures
 
     def _cloud(self, index: int) -> o3d.geometry.PointCloud:
-        if index not in self._clouds:
-            if len(self._clouds) >= CLOUD_CACHE_SIZE:   # frames come in order: drop the oldest
-                self._clouds.pop(min(self._clouds))
-            self._clouds[index] = depth_cloud(self.sequence, index, self.config)
-        return self._clouds[index]
+        return _cached(self._clouds, index, CLOUD_CACHE_SIZE,
+                       lambda: depth_cloud(self.sequence, index))
+
+    def _image(self, index: int) -> o3d.geometry.RGBDImage:
+        return _cached(self._images, index, IMAGE_CACHE_SIZE,
+                       lambda: read_rgbd_image(self.sequence, index))
 
     def rgbd(self, source: int, target: int, init: np.ndarray) -> tuple[bool, np.ndarray, np.ndarray]:
         """Hybrid RGB-D odometry: (success, source -> target, information)."""
         option = odometry.OdometryOption(depth_diff_max=self.config["depth_diff_max"],
                                          depth_min=self.config["depth_min"],
-                                         depth_max=self.config["depth_max"])
+                                         depth_max=self.sequence.depth_max)
         success, transformation, information = odometry.compute_rgbd_odometry(
-            read_rgbd_image(self.sequence, source, self.config),
-            read_rgbd_image(self.sequence, target, self.config),
-            self.sequence.intrinsic, init, odometry.RGBDOdometryJacobianFromHybridTerm(), option)
+            self._image(source), self._image(target), self.sequence.intrinsic, init, odometry.RGBDOdometryJacobianFromHybridTerm(), option)
         return bool(success), np.asarray(transformation), np.asarray(information)
 
     def __call__(self, source: int, target: int, init: np.ndarray, init_is_prior: bool = True
@@ -148,9 +158,8 @@ class CheckedOdometry:
                         icp_result: np.ndarray) -> bool:
         """Whether the odometry result's photometric residual is lower than ICP's (ties go
         to ICP, as on images without texture)."""
-        images = (read_rgbd_image(self.sequence, source, self.config),
-                  read_rgbd_image(self.sequence, target, self.config))
-        residual = [photometric_residual(*images, self.sequence.intrinsic, candidate,
+        residual = [photometric_residual(self._image(source), self._image(target),
+                                         self.sequence.intrinsic, candidate,
                                          self.config["depth_diff_max"])
                     for candidate in (odometry_result, icp_result)]
         return residual[0] < residual[1]

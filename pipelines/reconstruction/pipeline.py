@@ -249,6 +249,9 @@ def reconstruct(input: str | Path, out: str | Path,
     out = Path(out)
     check_out_folder(out)
     source = discover_input(input, settings)
+    depth_max_auto = settings["depth_max"] == "auto"
+    if isinstance(source, RGBDSequence):   # the stage keys and the report hold the metres used
+        settings["depth_max"] = source.depth_max
     check_backend(settings["global_registration"], settings)
     run = _Run(source, out, settings, progress)
     stale = remove_stale_temporaries(out) if out.is_dir() else 0
@@ -264,7 +267,8 @@ def reconstruct(input: str | Path, out: str | Path,
                             TRAJECTORY_TUM], lambda: integrate(run))
     run.report.update({
         "input": str(Path(input)), "input_kind": "rgbd" if isinstance(source, RGBDSequence)
-        else "fragments", "config": settings, "ignored_config_keys": unused_open3d_keys(raw),
+        else "fragments", "config": settings, "depth_max_auto": depth_max_auto,
+        "ignored_config_keys": unused_open3d_keys(raw),
         "intrinsic": getattr(source, "intrinsic_source", None),
         "stale_temporary_files_removed": stale,
         "outputs": {"mesh": SCENE_MESH, "points": SCENE_POINTS, "glb": SCENE_GLB,

@@ -18,13 +18,11 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import open3d as o3d
 
-from o3d_geotr.baselines import downsample_with_normals
-
 from .icp import multiscale_icp
 from .information import INFORMATION_RULE
 from .optimization import relative_pose
 from .pair_cache import PairCache
-from .registration import verify_pair
+from .registration import verification_clouds, verify_pair
 
 reg = o3d.pipelines.registration
 REFINE_ITERATIONS = [50, 30, 14]
@@ -35,7 +33,7 @@ def discover_loop_closures(clouds: Sequence[o3d.geometry.PointCloud], optimized:
     """Node pairs (s < t) without an edge in `optimized` whose clouds, placed by its poses,
     overlap by at least `min_overlap_ratio` (the weak-edge rule's measure)."""
     voxel = config["voxel_size"]
-    verification = [downsample_with_normals(cloud, voxel) for cloud in clouds]
+    verification = verification_clouds(clouds, voxel)
     linked = {(min(e.source_node_id, e.target_node_id), max(e.source_node_id, e.target_node_id))
               for e in optimized.edges}
     found = []

@@ -32,6 +32,12 @@ reg = o3d.pipelines.registration
 ODOMETRY_ICP_ITERATIONS = 50
 
 
+def verification_clouds(clouds: Sequence[o3d.geometry.PointCloud],
+                        voxel: float) -> list[o3d.geometry.PointCloud]:
+    """The clouds the weak-edge rule measures overlap on: voxelised at `voxel`, with normals."""
+    return [downsample_with_normals(cloud, voxel) for cloud in clouds]
+
+
 def verify_pair(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
                 transformation: np.ndarray, voxel: float) -> tuple[np.ndarray, float]:
     """Information and overlap ratio of verification clouds `source` -> `target` aligned by
@@ -63,7 +69,7 @@ def register_loop_closure_pair(paths: Sequence[Path],
                                verification: Sequence[o3d.geometry.PointCloud], s: int, t: int,
                                config: Mapping[str, Any], cache: PairCache) -> dict[str, Any]:
     """Back-end registration of fragments s and t, judged by the weak-edge rule on the
-    `verification` clouds (`downsample_with_normals` at `voxel_size`). Only the back-end's
+    `verification` clouds (`verification_clouds` at `voxel_size`). Only the back-end's
     answer is cached: the information and overlap follow from it."""
     backend = config["global_registration"]
     key = cache.key(f"global-{backend}", paths[s], paths[t], backend_settings(backend, config))
@@ -167,7 +173,7 @@ def register_fragments(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Poin
     pairs passes the weak-edge rule cannot be placed: the graph holds the largest connected
     set of fragments (all of them for RGB-D input, which odometry edges connect).
     """
-    verification = [downsample_with_normals(cloud, config["voxel_size"]) for cloud in clouds]
+    verification = verification_clouds(clouds, config["voxel_size"])
     edges = []
     for s, t in candidate_pairs(len(paths)):
         if odometry_init is not None and t == s + 1:

@@ -52,7 +52,7 @@ def integrate_scene(sequence: RGBDSequence, poses: Sequence[np.ndarray],
                     config: Mapping[str, Any], out: Path,
                     on_frame: Callable[[], None] = lambda: None) -> dict[str, int]:
     """Fuse all frames, write mesh, point cloud, .glb and trajectories; return counts."""
-    volume = TSDFVolume(config, sequence.intrinsic)
+    volume = TSDFVolume(config, sequence)
     integrate_frames(sequence, range(len(sequence)), poses, config, volume, on_frame)
     mesh = volume.extract_triangle_mesh()
     if mesh.is_empty():

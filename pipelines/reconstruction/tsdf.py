@@ -11,6 +11,7 @@ import open3d as o3d
 import open3d.core as o3c
 
 from .geometry_files import canonical_mesh, canonical_point_cloud
+from .inputs import RGBDSequence
 
 TSDF_RESOLUTION = 512  # voxels along tsdf_cubic_size, as Open3D's reconstruction system
 # A surface voxel must be seen by this many frames (fewer if fewer were fused) to be kept.
@@ -20,11 +21,11 @@ MIN_OBSERVATIONS = 3
 class TSDFVolume:
     """A coloured TSDF volume; integrate frames with camera-to-world poses, extract geometry."""
 
-    def __init__(self, config: Mapping[str, Any], intrinsic: o3d.camera.PinholeCameraIntrinsic):
+    def __init__(self, config: Mapping[str, Any], sequence: RGBDSequence):
         self.voxel_size = config["tsdf_cubic_size"] / TSDF_RESOLUTION
-        self.depth_scale = float(config["depth_scale"])
-        self.depth_max = float(config["depth_max"])
-        self.intrinsic = o3c.Tensor(intrinsic.intrinsic_matrix, o3c.float64)
+        self.depth_scale = sequence.depth_scale
+        self.depth_max = sequence.depth_max
+        self.intrinsic = o3c.Tensor(sequence.intrinsic.intrinsic_matrix, o3c.float64)
         self.grid = o3d.t.geometry.VoxelBlockGrid(
             attr_names=("tsdf", "weight", "color"),
             attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
