@@ -153,3 +153,17 @@ def test_real_frames_are_not_degenerate():
 def test_negative_degenerate_eigenvalue_is_a_config_error():
     with pytest.raises(ValueError, match="odometry_degenerate_eigenvalue"):
         load_config(None, {"odometry_degenerate_eigenvalue": -0.1})
+
+
+def test_non_finite_odometry_is_a_failure(monkeypatch):
+    """Open3D 0.20 can report success with an all-NaN motion (seen on a held-out synthetic
+    keyframe pair); that is a failure with identity motion and information, never NaN in
+    the fragment pose graph (which crashed the next check)."""
+    odometry, _ = _setup()
+    nan = np.full((4, 4), np.nan)
+    monkeypatch.setattr(o3d.pipelines.odometry, "compute_rgbd_odometry",
+                        lambda *args: (True, nan, np.full((6, 6), np.nan)))
+    success, transformation, information = odometry(0, 1, np.identity(4))
+    assert not success
+    np.testing.assert_array_equal(transformation, np.identity(4))
+    np.testing.assert_array_equal(information, np.identity(6))

@@ -101,13 +101,20 @@ class CheckedOdometry:
                        lambda: read_rgbd_image(self.sequence, index))
 
     def rgbd(self, source: int, target: int, init: np.ndarray) -> tuple[bool, np.ndarray, np.ndarray]:
-        """Hybrid RGB-D odometry: (success, source -> target, information)."""
+        """Hybrid RGB-D odometry: (success, source -> target, information). A non-finite
+        result is a failure (identity, identity information): Open3D 0.20 reports success
+        with an all-NaN transformation on some pairs (held-out l_shape frames 320 -> 390,
+        depth_max 3.44 m, started from the odometry chain)."""
         option = odometry.OdometryOption(depth_diff_max=self.config["depth_diff_max"],
                                          depth_min=self.config["depth_min"],
                                          depth_max=self.sequence.depth_max)
         success, transformation, information = odometry.compute_rgbd_odometry(
-            self._image(source), self._image(target), self.sequence.intrinsic, init, odometry.RGBDOdometryJacobianFromHybridTerm(), option)
-        return bool(success), np.asarray(transformation), np.asarray(information)
+            self._image(source), self._image(target), self.sequence.intrinsic, init,
+            odometry.RGBDOdometryJacobianFromHybridTerm(), option)
+        transformation, information = np.asarray(transformation), np.asarray(information)
+        if not (np.isfinite(transformation).all() and np.isfinite(information).all()):
+            return False, np.identity(4), np.identity(6)
+        return bool(success), transformation, information
 
     def __call__(self, source: int, target: int, init: np.ndarray, init_is_prior: bool = True
                  ) -> tuple[bool, np.ndarray, np.ndarray]:
