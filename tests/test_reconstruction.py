@@ -177,6 +177,7 @@ def test_fragment_folder_input_skips_stage_one(run, tmp_path):
                              o3d.geometry.PointCloud(sphere.vertices))
     report = reconstruct(folder, tmp_path / "out", CONFIG)
     assert report["input_kind"] == "fragments" and "fragments" not in report["stages"]
+    assert report["depth_max_auto"] is None      # no depth is read
     registration = report["stages"]["registration"]
     assert registration["fragments_in_graph"] == [0, 2, 3]
     assert registration["fragments_dropped"] == [str(folder / "cloud_bin_1.ply")]

@@ -12,6 +12,7 @@ from click.testing import CliRunner
 
 from cli import main
 from pipelines import reconstruct
+from pipelines.reconstruction.cli import metres_or_auto
 from pipelines.reconstruction.config import DEFAULT_CONFIG, load_config
 from pipelines.reconstruction.depth_range import auto_depth_max, sample_frame_indices
 from pipelines.reconstruction.inputs import FragmentSet, RGBDSequence, discover_input
@@ -231,3 +232,10 @@ def test_auto_depth_max_follows_the_sequence_and_a_set_value_wins(frames):
     chosen = discover_input(frames, load_config()).depth_max
     assert 3.0 < chosen < 4.0 and chosen == auto_depth_max(deeper, 0.3)
     assert discover_input(frames, load_config(None, {"depth_max": 3.2})).depth_max == 3.2
+
+
+def test_cli_depth_max_takes_metres_or_auto(tmp_path):
+    assert metres_or_auto("auto") == "auto" and metres_or_auto("3.5") == 3.5
+    result = CliRunner().invoke(main, ["reconstruct", str(tmp_path), "--depth-max", "far"])
+    assert result.exit_code == 2
+    assert "--depth-max" in result.output and "neither a number of metres nor auto" in result.output

@@ -16,6 +16,16 @@ class InputError(click.ClickException):
     exit_code = 2
 
 
+def metres_or_auto(value: str) -> float | str:
+    """A --depth-max value: a number of metres, or "auto"."""
+    if value == "auto":
+        return value
+    try:
+        return float(value)
+    except ValueError:
+        raise click.BadParameter(f"{value!r} is neither a number of metres nor auto") from None
+
+
 @click.command("reconstruct")
 @click.argument("input", required=False, type=click.Path(path_type=Path))
 @click.option("--out", type=click.Path(path_type=Path), default=Path("reconstruction"),
@@ -29,14 +39,15 @@ class InputError(click.ClickException):
 @click.option("--voxel-size", type=float, help="Registration voxel, metres [voxel_size].")
 @click.option("--n-frames-per-fragment", type=int, help="[n_frames_per_fragment]")
 @click.option("--depth-scale", type=float, help="Depth units per metre [depth_scale].")
-@click.option("--depth-max", type=float,
-              help="Metres [depth_max; default auto: where 80 % of the depth lies, 3-4 m].")
+@click.option("--depth-max", type=metres_or_auto,
+              help="Metres, or auto [depth_max; default auto: where 80 % of the depth lies, "
+                   "3-4 m].")
 @click.option("--seed", type=int, help="[seed]")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def reconstruct_command(input: Path | None, out: Path, config_path: Path | None,
                         backend: str | None, weights: str | None, voxel_size: float | None,
                         n_frames_per_fragment: int | None, depth_scale: float | None,
-                        depth_max: float | None, seed: int | None, quiet: bool) -> None:
+                        depth_max: float | str | None, seed: int | None, quiet: bool) -> None:
     """Reconstruct an RGB-D folder or a fragment folder INPUT into --out.
 
     Without INPUT it runs on the demo sequence: a 150-frame synthetic scan generated once

@@ -249,8 +249,9 @@ def reconstruct(input: str | Path, out: str | Path,
     out = Path(out)
     check_out_folder(out)
     source = discover_input(input, settings)
-    depth_max_auto = settings["depth_max"] == "auto"
+    depth_max_auto = None                  # fragment folders read no depth
     if isinstance(source, RGBDSequence):   # the stage keys and the report hold the metres used
+        depth_max_auto = settings["depth_max"] == "auto"
         settings["depth_max"] = source.depth_max
     check_backend(settings["global_registration"], settings)
     run = _Run(source, out, settings, progress)
