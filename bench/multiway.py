@@ -82,11 +82,10 @@ def fragment_truth(camera_to_world: list[np.ndarray], s: int, t: int,
             @ camera_to_world[s * frames_per_fragment])
 
 
-def wrong_loop_closures(out: Path, gt: Path, fragments: list[int],
+def wrong_loop_closures(out: Path, camera_to_world: list[np.ndarray], fragments: list[int],
                         frames_per_fragment: int) -> int:
     """Loop closures kept by the first optimisation whose relative pose is off the ground
     truth by more than WRONG_LOOP_CLOSURE."""
-    camera_to_world = read_camera_poses_log(gt)
     wrong = 0
     for edge in read_pose_graph(out / GLOBAL_POSE_GRAPH_OPTIMIZED).edges:
         s, t = edge.source_node_id, edge.target_node_id
@@ -98,12 +97,11 @@ def wrong_loop_closures(out: Path, gt: Path, fragments: list[int],
     return wrong
 
 
-def stage1_floor(out: Path, gt: Path, n_fragments: int,
+def stage1_floor(out: Path, camera_to_world: list[np.ndarray], n_fragments: int,
                  frames_per_fragment: int) -> float | None:
     """ATE RMSE (m) over all frames with each fragment's trajectory aligned on its own
     (fragments of fewer than 3 frames, which a rigid alignment cannot pin, left out); None if
     no fragment has 3 frames."""
-    camera_to_world = read_camera_poses_log(gt)
     errors = []
     for fragment in range(n_fragments):
         start = fragment * frames_per_fragment
@@ -137,11 +135,13 @@ def run_backend(sequence: Path, gt: Path, backend: str, config: dict, work: Path
     ate = evaluate_trajectory_files(out / "scene" / "trajectory.log", gt,
                                     config.get("frame_rate", 30.0))
     registration = report["stages"]["registration"]
-    rgbd = report["input_kind"] == "rgbd"
-    wrong = (wrong_loop_closures(out, gt, registration["fragments_in_graph"],
-                                 config["n_frames_per_fragment"]) if rgbd else None)
-    floor = (stage1_floor(out, gt, report["stages"]["fragments"]["fragments"],
-                          config["n_frames_per_fragment"]) if rgbd else None)
+    wrong = floor = None
+    if report["input_kind"] == "rgbd":
+        camera_to_world = read_camera_poses_log(gt)
+        wrong = wrong_loop_closures(out, camera_to_world, registration["fragments_in_graph"],
+                                    config["n_frames_per_fragment"])
+        floor = stage1_floor(out, camera_to_world, report["stages"]["fragments"]["fragments"],
+                             config["n_frames_per_fragment"])
     return {"ate_rmse": ate.ate_rmse, "ate_max": ate.summary["max"],
             "frames": ate.summary["frames"], "ate_stage1_floor": floor,
             "seconds": {k: statistics.median(v) for k, v in timings.items() if v},

@@ -29,8 +29,7 @@ def sample_frame_indices(n_frames: int) -> list[int]:
 def auto_depth_max(depths_in_metres: Iterable[np.ndarray], depth_min: float) -> float:
     """The cut-off (metres, to the centimetre) that keeps AUTO_DEPTH_SHARE of the depth
     beyond `depth_min` in `depths_in_metres`, clamped to AUTO_DEPTH_MAX_RANGE."""
-    valid = np.concatenate([np.asarray(d, np.float64)[np.asarray(d) > depth_min].ravel()
-                            for d in depths_in_metres])
+    valid = np.concatenate([d[d > depth_min] for d in map(np.asarray, depths_in_metres)])
     low, high = AUTO_DEPTH_MAX_RANGE
     if valid.size == 0:
         return low
