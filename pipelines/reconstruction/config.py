@@ -15,6 +15,7 @@ BACKENDS = ("geotransformer", "fpfh-ransac", "fgr")
 # Open3D's own names for its global registration methods.
 BACKEND_ALIASES = {"ransac": "fpfh-ransac"}
 ICP_METHODS = ("color", "point_to_plane", "point_to_point")
+ODOMETRY_INITS = ("constant_velocity", "identity")
 
 DEFAULT_CONFIG: dict[str, Any] = {
     # RGB-D input
@@ -26,6 +27,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
                                       # sequence's depth lies, within [3, 4] m (Open3D: 3.0;
                                       # depth_range.py)
     "depth_diff_max": 0.07,           # odometry correspondence depth gap, metres
+    "odometry_init": "constant_velocity",  # (new) start of consecutive-frame odometry: the
+                                      # previous pair's checked motion (also the prior kept
+                                      # in degenerate directions), or "identity" (Open3D)
     "odometry_icp_max_deviation": 0.02,  # (new) depth ICP replaces RGB-D odometry that
                                       # disagrees with it by more (metres at 1 m) unless
                                       # colour prefers the odometry; 0: off
@@ -102,8 +106,9 @@ def validate_config(config: Mapping[str, Any]) -> dict[str, Any]:
             merged["geotransformer_weights"], str):
         raise ValueError("config keys 'path_intrinsic' and 'geotransformer_weights' must be "
                          "strings (file paths, or \"\" for the default)")
-    if merged["icp_method"] not in ICP_METHODS:
-        raise ValueError(f"icp_method {merged['icp_method']!r} is not one of {list(ICP_METHODS)}")
+    for key, allowed in (("icp_method", ICP_METHODS), ("odometry_init", ODOMETRY_INITS)):
+        if merged[key] not in allowed:
+            raise ValueError(f"{key} {merged[key]!r} is not one of {list(allowed)}")
     depth_max = merged["depth_max"]   # "auto": depth_range.py chooses it per sequence
     if depth_max != "auto" and (isinstance(depth_max, bool) or not isinstance(
             depth_max, (int, float)) or depth_max <= 0):

@@ -1,7 +1,11 @@
 """Stage 1: fragments from an RGB-D sequence.
 
 Per fragment of `n_frames_per_fragment` frames: RGB-D odometry (checked by depth ICP and
-for degenerate directions, see `odometry.py`) between consecutive frames and between
+for degenerate directions, see `odometry.py`) between consecutive frames (started, with
+`odometry_init` "constant_velocity", from the previous pair's motion: a hand-held camera's
+motion changes little in 1/30 s, and in directions the depth leaves unconstrained that
+prior beats Open3D's identity; the first pair of a fragment and the pair after a failure
+start from the identity) and between
 keyframes (every `n_keyframes_per_n_frame`-th frame, initialised from the odometry chain),
 a fragment pose graph optimised with line processes, and TSDF fusion of its frames
 (VoxelBlockGrid) into a coloured point cloud in the frame of its first camera.
@@ -41,11 +45,14 @@ def make_fragment_pose_graph(sequence: RGBDSequence, frames: range,
     pose_graph.nodes.append(reg.PoseGraphNode(np.identity(4)))
     world_to_camera = np.identity(4)
     failures = 0
+    motion = np.identity(4)
     for local, frame in enumerate(frames[:-1]):
-        success, transformation, information = rgbd_odometry(frame, frame + 1, np.identity(4))
+        init = motion if config["odometry_init"] == "constant_velocity" else np.identity(4)
+        success, transformation, information = rgbd_odometry(frame, frame + 1, init)
         if not success:
             failures += 1
             transformation = np.identity(4)
+        motion = transformation
         world_to_camera = transformation @ world_to_camera
         pose_graph.nodes.append(reg.PoseGraphNode(np.linalg.inv(world_to_camera)))
         pose_graph.edges.append(reg.PoseGraphEdge(local, local + 1, transformation, information,

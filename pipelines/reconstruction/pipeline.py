@@ -44,11 +44,11 @@ PAIR_CACHE = "cache/pairs"
 # Part of every stage key: bumped when a stage's results change for the same settings
 # (a stage's key chains into all later stages, so those are redone too).
 PIPELINE_VERSION = "2"
-STAGE_VERSIONS = {"fragments": 2, "registration": 4}
+STAGE_VERSIONS = {"fragments": 3, "registration": 4}
 
 # The config keys each stage's result depends on (its resume key hashes them).
 STAGE_SETTINGS = {
-    "fragments": ("depth_scale", "depth_min", "depth_max", "depth_diff_max",
+    "fragments": ("depth_scale", "depth_min", "depth_max", "depth_diff_max", "odometry_init",
                   "odometry_icp_max_deviation", "odometry_degenerate_eigenvalue",
                   "n_frames_per_fragment", "n_keyframes_per_n_frame", "tsdf_cubic_size",
                   "sdf_trunc", "block_count", "preference_loop_closure_odometry",
