@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from pipelines.io_formats import read_camera_poses_log
 from pipelines.reconstruction.config import load_config
+from pipelines.reconstruction.fragments import make_fragment_pose_graph
 from pipelines.reconstruction.inputs import discover_rgbd_sequence
 from pipelines.reconstruction.odometry import CheckedOdometry, read_rgbd_image, transform_deviation
 from pipelines.reconstruction.photometric import photometric_residual
@@ -167,3 +168,42 @@ def test_non_finite_odometry_is_a_failure(monkeypatch):
     assert not success
     np.testing.assert_array_equal(transformation, np.identity(4))
     np.testing.assert_array_equal(information, np.identity(6))
+
+
+@pytest.mark.parametrize("mode", ["constant_velocity", "identity"])
+def test_consecutive_odometry_starts_from_the_previous_motion(monkeypatch, mode):
+    """With "constant_velocity" each consecutive pair starts from the previous pair's checked
+    motion (the identity for the first pair and after a failure, here pair 1 -> 2); with
+    "identity" every pair starts from the identity, as in Open3D."""
+    config = load_config(None, {"odometry_init": mode})
+    sequence = discover_rgbd_sequence(FRAMES, config)
+    starts = []
+    checked, rgbd = CheckedOdometry.__call__, CheckedOdometry.rgbd
+
+    def recording(self, source, target, init, init_is_prior=True):
+        if init_is_prior:
+            starts.append(np.array(init))
+        return checked(self, source, target, init, init_is_prior)
+
+    def failing_at_1(self, source, target, init):
+        if source == 1 and target == 2:
+            return False, np.identity(4), np.identity(6)
+        return rgbd(self, source, target, init)
+
+    monkeypatch.setattr(CheckedOdometry, "__call__", recording)
+    monkeypatch.setattr(CheckedOdometry, "rgbd", failing_at_1)
+    pose_graph, stats = make_fragment_pose_graph(sequence, range(5), config)
+    assert stats["odometry_failures"] == 1
+    motions = [np.asarray(edge.transformation) for edge in pose_graph.edges if not edge.uncertain]
+    expected = [np.identity(4)] * 4
+    if mode == "constant_velocity":
+        expected = [np.identity(4), motions[0], np.identity(4), motions[2]]
+        assert transform_deviation(motions[0], np.identity(4)) > 0.005   # a real motion
+    assert len(starts) == 4
+    for start, want in zip(starts, expected):
+        np.testing.assert_array_equal(start, want)
+
+
+def test_unknown_odometry_init_is_a_config_error():
+    with pytest.raises(ValueError, match="odometry_init 'zero' is not one of"):
+        load_config(None, {"odometry_init": "zero"})
