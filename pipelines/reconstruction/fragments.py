@@ -4,8 +4,9 @@ Per fragment of `n_frames_per_fragment` frames: RGB-D odometry (checked by depth
 for degenerate directions, see `odometry.py`) between consecutive frames (started, with
 `odometry_init` "constant_velocity", from the previous pair's motion: a hand-held camera's
 motion changes little in 1/30 s, and in directions the depth leaves unconstrained that
-prior beats Open3D's identity; the first pair of a fragment and the pair after a failure
-start from the identity) and between
+prior beats Open3D's identity: on the held-out L-shaped sequence the fragments' own error
+fell from 5.6 to 2.9 mm, BENCHMARKS.md session 14; the first pair of a fragment and the pair
+after a failure start from the identity) and between
 keyframes (every `n_keyframes_per_n_frame`-th frame, initialised from the odometry chain),
 a fragment pose graph optimised with line processes, and TSDF fusion of its frames
 (VoxelBlockGrid) into a coloured point cloud in the frame of its first camera.
