@@ -3,8 +3,10 @@ from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
+import pytest
 
 from pipelines.reconstruction import load_config
+from pipelines.reconstruction.icp import multiscale_icp, truncated_cost
 from pipelines.reconstruction.pair_cache import PairCache
 from pipelines.reconstruction.refinement import discover_loop_closures, refine_pose_graph
 
@@ -66,3 +68,37 @@ def test_discovered_pairs_become_uncertain_icp_edges(tmp_path):
         (0, 1, False), (1, 2, False), (0, 2, True)]
     np.testing.assert_allclose(np.asarray(refined.edges[2].transformation), np.identity(4),
                                atol=2e-3)
+
+
+def _evaluation(fitness: float, inlier_rmse: float) -> reg.RegistrationResult:
+    result = reg.RegistrationResult()
+    result.fitness, result.inlier_rmse = fitness, inlier_rmse
+    return result
+
+
+def test_icp_guard_weighs_inlier_share_and_residual_together():
+    distance = 1.4 * 0.05 / 4   # the finest refinement scale
+    # the demo's edge 0-1 (BENCHMARKS.md, session 15): from a 27 mm-off start ICP reached
+    # 2 mm, trading 0.15 % of fitness for a 20 % lower RMSE -- that is convergence
+    start, converged = _evaluation(0.8800, 0.00662), _evaluation(0.8785, 0.00527)
+    assert truncated_cost(converged, distance) < truncated_cost(start, distance)
+    # losing a fifth of the inliers is worse, even at a lower residual
+    assert truncated_cost(_evaluation(0.70, 0.004), distance) > truncated_cost(start, distance)
+    assert truncated_cost(_evaluation(0.0, 0.0), distance) == pytest.approx(distance ** 2)
+
+
+def test_multiscale_icp_converges_or_stays_at_the_start_when_lost():
+    rng = np.random.default_rng(2)
+    corner = _room_corner(rng, 0.0)
+    moved = np.identity(4)
+    moved[:3, 3] = [0.03, -0.02, 0.01]
+    scales = [0.05, 0.025, 0.0125]
+    transformation, _, kept = multiscale_icp(corner, corner, scales, [50, 30, 14], moved,
+                                             "point_to_plane")
+    assert not kept
+    np.testing.assert_allclose(transformation, np.identity(4), atol=2e-3)
+    far = np.identity(4)
+    far[:3, 3] = [10.0, 0.0, 0.0]   # no correspondence within reach: ICP is lost
+    transformation, _, _ = multiscale_icp(corner, corner, scales, [50, 30, 14], far,
+                                          "point_to_plane")
+    np.testing.assert_allclose(transformation, far)

@@ -1,5 +1,13 @@
 """Multi-scale ICP (coloured where both clouds have colour) and its information matrix
-(point-to-plane, `information.py`)."""
+(point-to-plane, `information.py`).
+
+Divergence guard: ICP's result replaces `init` unless it fits worse by the truncated
+quadratic cost ICP minimises -- mean over source points of min(d, tau)^2, tau the finest
+correspondence distance -- which weighs inlier share and residual in one number. The
+earlier rule (fitness first, RMSE only on ties) called ICP diverged when it traded 0.2 % of
+fitness for a 20 % lower RMSE: on the demo it kept 25-27 mm-off starts where ICP had reached
+2 mm (BENCHMARKS.md, session 15).
+"""
 from __future__ import annotations
 
 import numpy as np
@@ -12,6 +20,15 @@ from .numerics import quantize_information, quantize_transform
 
 reg = o3d.pipelines.registration
 LAMBDA_GEOMETRIC = 0.968  # Open3D reconstruction system's coloured-ICP weight
+# Part of the cache key of every cached ICP result: names the divergence guard's rule.
+ICP_GUARD_RULE = "truncated-quadratic-cost"
+
+
+def truncated_cost(evaluation: reg.RegistrationResult, distance: float) -> float:
+    """Mean over source points of min(d, distance)^2, from an `evaluate_registration` at
+    `distance`: inliers contribute their squared residual, the rest distance^2."""
+    fitness = evaluation.fitness
+    return fitness * evaluation.inlier_rmse ** 2 + (1.0 - fitness) * distance ** 2
 
 
 def _icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, distance: float,
@@ -35,9 +52,8 @@ def multiscale_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCl
     At each scale both clouds are voxel-downsampled, normals estimated (radius 2 voxels) and
     ICP run with a 1.4-voxel correspondence distance, as Open3D's reconstruction system.
     `method` "color" falls back to point-to-plane when a cloud has no colours.
-    Guard: if ICP loses all correspondences, or the result fits worse than `init` at the
-    finest scale (lower fitness, or equal fitness and higher RMSE), ICP has diverged and
-    `init` is kept.
+    Guard: if ICP loses all correspondences, or the result has a higher `truncated_cost`
+    than `init` at the finest scale, ICP has diverged and `init` is kept.
     Returns (transformation, information at the finest scale, kept_initial).
     """
     if method == "color" and not (source.has_colors() and target.has_colors()):
@@ -56,8 +72,7 @@ def multiscale_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCl
             break
     before = reg.evaluate_registration(src, tgt, distance, init)
     after = reg.evaluate_registration(src, tgt, distance, transformation)
-    kept_initial = lost or (after.fitness, -after.inlier_rmse) < (before.fitness,
-                                                                   -before.inlier_rmse)
+    kept_initial = lost or truncated_cost(after, distance) > truncated_cost(before, distance)
     if kept_initial:
         transformation = init
     information, _ = edge_information(src, tgt, transformation, distance)

@@ -18,7 +18,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import open3d as o3d
 
-from .icp import multiscale_icp
+from .icp import ICP_GUARD_RULE, multiscale_icp
 from .information import INFORMATION_RULE
 from .optimization import relative_pose
 from .pair_cache import PairCache
@@ -61,7 +61,8 @@ def refine_pose_graph(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Point
     voxel = config["voxel_size"]
     scales = [voxel, voxel / 2, voxel / 4]
     settings = {"voxel_sizes": scales, "iterations": REFINE_ITERATIONS,
-                "icp_method": config["icp_method"], "information": INFORMATION_RULE}
+                "icp_method": config["icp_method"], "information": INFORMATION_RULE,
+                "guard": ICP_GUARD_RULE}
     edges = [(e.source_node_id, e.target_node_id, e.uncertain) for e in optimized.edges]
     edges += [(s, t, True) for s, t in discovered]
     refined, diverged = reg.PoseGraph(), 0
