@@ -61,8 +61,8 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "icp_method": "color",            # falls back to point_to_plane for fragments without colour
     "discover_loop_closures": False,  # (new) refinement also registers, by ICP, pairs that
                                       # overlap by min_overlap_ratio under the optimised
-                                      # poses (refinement.py); helps a back-end that misses
-                                      # loop closures, can hurt after a poor first optimisation
+                                      # poses (refinement.py); off: made most held-out
+                                      # runs worse (BENCHMARKS.md, session 15)
     # Determinism
     "seed": 0,                        # (new)
 }

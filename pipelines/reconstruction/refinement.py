@@ -4,11 +4,11 @@ Scales voxel_size, /2, /4 with 50, 30, 14 iterations (Open3D's reconstruction sy
 coloured ICP where both fragments have colour. With `discover_loop_closures`, pairs without
 an edge whose fragments overlap by at least `min_overlap_ratio` once placed by the optimised
 poses -- loop closures the back-end missed, or got wrong and the line process pruned -- are
-registered by the same ICP from the optimised poses, as uncertain edges. On held-out
-sequences that cut fgr's ATE by up to 3 mm, but ICP from a poor first optimisation can
-converge wrongly: on the demo scan it cost geotransformer 2 mm (BENCHMARKS.md, session 10),
-hence off by default. The refined graph keeps the optimised node poses as its starting point
-and is optimised a second time.
+registered by the same ICP from the optimised poses, as uncertain edges. Off by default:
+since the ICP guard's fix (session 15) it makes most held-out runs worse (fgr on the L-shaped
+room 5.59 -> 6.85 mm), as the extra edges are rigid fits to fragments bent inside
+(BENCHMARKS.md, session 15). The refined graph keeps the optimised node poses as its starting
+point and is optimised a second time.
 """
 from __future__ import annotations
 
