@@ -4,7 +4,7 @@
 Divergence guard: ICP's result replaces `init` unless it fits worse by the truncated
 quadratic cost ICP minimises -- mean over source points of min(d, tau)^2, tau the finest
 correspondence distance -- which weighs inlier share and residual in one number. The
-earlier rule (fitness first, RMSE only on ties) called ICP diverged when it traded 0.2 % of
+earlier rule (fitness first, RMSE only on ties) called ICP diverged when it traded 0.15 % of
 fitness for a 20 % lower RMSE: on the demo it kept 25-27 mm-off starts where ICP had reached
 2 mm (BENCHMARKS.md, session 15).
 """
@@ -15,13 +15,14 @@ import open3d as o3d
 
 from o3d_geotr.baselines import downsample_with_normals
 
-from .information import edge_information
+from .information import INFORMATION_RULE, edge_information
 from .numerics import quantize_information, quantize_transform
 
 reg = o3d.pipelines.registration
 LAMBDA_GEOMETRIC = 0.968  # Open3D reconstruction system's coloured-ICP weight
-# Part of the cache key of every cached ICP result: names the divergence guard's rule.
-ICP_GUARD_RULE = "truncated-quadratic-cost"
+# The rules behind every `multiscale_icp` result (its information matrix, its divergence
+# guard): part of the cache key of each cached one.
+ICP_RULES = {"information": INFORMATION_RULE, "guard": "truncated-quadratic-cost"}
 
 
 def truncated_cost(evaluation: reg.RegistrationResult, distance: float) -> float:

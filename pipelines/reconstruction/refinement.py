@@ -18,8 +18,7 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 import open3d as o3d
 
-from .icp import ICP_GUARD_RULE, multiscale_icp
-from .information import INFORMATION_RULE
+from .icp import ICP_RULES, multiscale_icp
 from .optimization import relative_pose
 from .pair_cache import PairCache
 from .registration import verification_clouds, verify_pair
@@ -61,8 +60,7 @@ def refine_pose_graph(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Point
     voxel = config["voxel_size"]
     scales = [voxel, voxel / 2, voxel / 4]
     settings = {"voxel_sizes": scales, "iterations": REFINE_ITERATIONS,
-                "icp_method": config["icp_method"], "information": INFORMATION_RULE,
-                "guard": ICP_GUARD_RULE}
+                "icp_method": config["icp_method"], **ICP_RULES}
     edges = [(e.source_node_id, e.target_node_id, e.uncertain) for e in optimized.edges]
     edges += [(s, t, True) for s, t in discovered]
     refined, diverged = reg.PoseGraph(), 0

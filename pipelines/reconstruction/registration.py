@@ -23,8 +23,8 @@ import open3d as o3d
 from o3d_geotr.baselines import downsample_with_normals
 
 from .backends import backend_settings, register_global
-from .icp import ICP_GUARD_RULE, multiscale_icp
-from .information import INFORMATION_RULE, edge_information
+from .icp import ICP_RULES, multiscale_icp
+from .information import edge_information
 from .numerics import quantize_information, quantize_transform
 from .pair_cache import PairCache
 
@@ -52,7 +52,7 @@ def register_odometry_pair(paths: Sequence[Path], clouds: Sequence[o3d.geometry.
                            cache: PairCache) -> dict[str, Any]:
     """ICP-verified odometry edge between consecutive fragments s and t = s + 1."""
     settings = {"voxel_size": config["voxel_size"], "icp_method": config["icp_method"],
-                "information": INFORMATION_RULE, "guard": ICP_GUARD_RULE}
+                **ICP_RULES}
     key = cache.key("odometry-icp", paths[s], paths[t], settings, init)
     record = cache.get(key)
     if record is None:
