@@ -6,7 +6,8 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
-from pipelines.reconstruction.degeneracy import (keep_initial_in_weak_directions,
+from pipelines.reconstruction.degeneracy import (down_weight_weak_directions, is_degenerate,
+                                                 keep_initial_in_weak_directions,
                                                  point_to_plane_information, weak_directions)
 
 
@@ -78,5 +79,27 @@ def test_a_single_weak_direction_is_not_degenerate():
     rng = np.random.default_rng(3)
     edge = _cloud(*map(np.vstack, zip(*(_plane(rng, axis, 1.0) for axis in (0, 2)))))
     information = point_to_plane_information(edge, edge, np.identity(4), 0.05)
-    assert (np.linalg.eigvalsh(information) < 0.005).sum() == 1
-    assert weak_directions(information, 0.005).shape == (6, 0)
+    weak = weak_directions(information, 0.005)
+    assert weak.shape == (6, 1) and not is_degenerate(weak)
+    assert is_degenerate(weak_directions(point_to_plane_information(
+        _cloud(*_plane(rng, 2, 1.5)), _cloud(*_plane(rng, 2, 1.5)), np.identity(4), 0.05), 0.005))
+
+
+def test_down_weighting_keeps_the_share_along_weak_directions_and_the_rest():
+    """Random PSD information and a random weak span: v^T I' v = share v^T I v inside the
+    span, I' = I on its complement, I' stays symmetric PSD, and no weak direction: no change."""
+    rng = np.random.default_rng(4)
+    for k in (1, 2, 3):
+        root = rng.normal(size=(6, 6))
+        information = root @ root.T
+        weak = np.linalg.qr(rng.normal(size=(6, k)))[0]
+        strong = np.linalg.qr(np.hstack([weak, rng.normal(size=(6, 6 - k))]))[0][:, k:]
+        result = down_weight_weak_directions(information, weak, share=0.01)
+        np.testing.assert_allclose(weak.T @ result @ weak, 0.01 * weak.T @ information @ weak,
+                                   rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(strong.T @ result @ strong,
+                                   strong.T @ information @ strong, rtol=1e-10)
+        np.testing.assert_allclose(result, result.T, atol=1e-12)
+        assert np.linalg.eigvalsh(result).min() > -1e-10
+    np.testing.assert_array_equal(down_weight_weak_directions(information, weak[:, :0]),
+                                  information)

@@ -123,24 +123,30 @@ def _plain_wall_sequence(folder: Path, frames: int = 2):
 def test_plain_wall_slide_is_taken_from_the_initial_motion(tmp_path, monkeypatch):
     """Odometry that slides 6 cm along a plain wall (and turns 3 degrees about its normal)
     between two identical views comes back as the initial motion (identity) in those
-    directions, and as a loop closure (no motion prior) it is a failure; with the fallback
-    off most of the slide survives the depth ICP check."""
+    directions, with 1 % of the information there, and as a loop closure (no motion prior)
+    it is a failure; with the fallback off most of the slide survives the depth ICP check."""
     config = load_config(None, {})
     sequence = discover_rgbd_sequence(_plain_wall_sequence(tmp_path), config)
     slid = np.identity(4)
     slid[:3, :3] = Rotation.from_euler("z", 3, degrees=True).as_matrix()
     slid[:3, 3] = [0.06, -0.02, 0.0]
+    diagonals = []
     for min_eigenvalue, degenerate in ((0.005, 1), (0.0, 0)):
         odometry = CheckedOdometry(sequence, {**config,
                                               "odometry_degenerate_eigenvalue": min_eigenvalue})
         monkeypatch.setattr(odometry, "rgbd", lambda s, t, init: (True, slid, np.identity(6)))
-        success, transformation, _ = odometry(0, 1, np.identity(4))
+        success, transformation, information = odometry(0, 1, np.identity(4))
         assert success and odometry.degenerate == degenerate
         error = transform_deviation(transformation, np.identity(4))
         assert error < 0.002 if degenerate else error > 0.03
+        diagonals.append(np.diag(information))
         # as a loop closure (init from a chain, not a motion prior) it cannot be verified
         success, _, _ = odometry(0, 1, np.identity(4), init_is_prior=False)
         assert success is (not degenerate) and odometry.degenerate_rejected == degenerate
+    # the slide directions (rotation about z, x and y translation) keep 1 % of their
+    # information, the tilts and the distance to the wall all of it
+    np.testing.assert_allclose(diagonals[0] / diagonals[1], [1, 1, 0.01, 0.01, 0.01, 1],
+                               rtol=0.05)
 
 
 def test_real_frames_are_not_degenerate():

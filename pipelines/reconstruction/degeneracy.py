@@ -11,6 +11,15 @@ takes the initial motion in the others. The constraint strength of each directio
 eigenvalue of the point-to-plane information matrix per correspondence, J = [q x n, n] for
 target point q with normal n: the mean squared residual (m^2) a unit motion along that
 direction causes (a metre of translation; a radian of rotation, lever arms in metres).
+
+Every weak direction, also a single one, is down-weighted in the edge's information matrix
+(`down_weight_weak_directions`). Open3D's RGB-D odometry information is point-to-point: it
+claims to know a slide along a plain wall as well as the distance to it, so in the fragment
+pose graph a keyframe loop closure that slid along such a wall outvotes the odometry chain,
+and a degenerate odometry edge holds on to its motion prior against the loop closures that
+do see the slide. Held-out synthetic sequences (BENCHMARKS.md, session 16): on multi_room
+fragment 3 three loop closures were 45 mm off, 42-44 mm of it along their one weak direction,
+and bent the fragment from 1.4 mm (odometry chain alone) to 6.9 mm; down-weighted, 0.8 mm.
 """
 from __future__ import annotations
 
@@ -27,6 +36,11 @@ from .information import point_to_plane_hessian
 # fragment by 8 cm), while with 2 or more weak directions odometry was off by 2.4-6.6 cm on
 # average and loop closures by 0.2-2 m.
 MIN_WEAK_DIRECTIONS = 2
+# The share of its information an edge keeps along a weak direction. Per-fragment error of
+# the optimised fragment pose graph (held-out room 0, l_shape 6, multi_room 3 and 4; mm) for
+# 1 (no down-weighting), 0.01, 0.001, 0.0001: 0.85 / 7.30 / 6.93 / 3.21, 0.86 / 6.11 / 0.84 /
+# 2.97, 0.86 / 6.03 / 1.34 / 3.18, 0.86 / 6.08 / 5.72 / 4.43 (nearly singular graphs).
+WEAK_INFORMATION_SHARE = 0.01
 
 
 def point_to_plane_information(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
@@ -40,10 +54,23 @@ def point_to_plane_information(source: o3d.geometry.PointCloud, target: o3d.geom
 
 def weak_directions(information: np.ndarray, min_eigenvalue: float) -> np.ndarray:
     """Orthonormal columns spanning the motion directions with information below
-    `min_eigenvalue` (6 x k); k = 0 when fewer than MIN_WEAK_DIRECTIONS are (not degenerate)."""
+    `min_eigenvalue` (6 x k, k >= 0)."""
     eigenvalues, eigenvectors = np.linalg.eigh(information)
-    weak = eigenvectors[:, eigenvalues < min_eigenvalue]
-    return weak if weak.shape[1] >= MIN_WEAK_DIRECTIONS else weak[:, :0]
+    return eigenvectors[:, eigenvalues < min_eigenvalue]
+
+
+def is_degenerate(weak: np.ndarray) -> bool:
+    """Whether a view with these weak directions (6 x k) leaves its motion unverifiable."""
+    return weak.shape[1] >= MIN_WEAK_DIRECTIONS
+
+
+def down_weight_weak_directions(information: np.ndarray, weak: np.ndarray,
+                                share: float = WEAK_INFORMATION_SHARE) -> np.ndarray:
+    """`information` (6x6, the same motion coordinates as `weak`) keeping `share` of itself
+    along the `weak` directions: S I S with S = 1 - (1 - sqrt(share)) W W^T, so that
+    v^T I' v = share * v^T I v for v in the weak span and I' = I on its complement."""
+    scale = np.identity(6) - (1.0 - np.sqrt(share)) * (weak @ weak.T)
+    return scale @ information @ scale
 
 
 def keep_initial_in_weak_directions(transformation: np.ndarray, initial: np.ndarray,

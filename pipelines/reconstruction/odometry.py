@@ -14,9 +14,12 @@ held-out sequences (2997 consecutive pairs, `bench/odometry_check.py`) the two d
 agree the odometry result is kept (it also uses colour).
 Last, in motion directions the depth geometry does not constrain (point-to-plane information
 per correspondence below `odometry_degenerate_eigenvalue`, see `degeneracy.py`), a plain wall
-lets both estimates slide: between consecutive frames the result takes the initial motion
-there; a keyframe loop closure (started from the odometry chain, no motion prior) is dropped,
-since a slid one that the line process cannot tell from a true one pulls the whole fragment.
+lets both estimates slide. Every result keeps only a small share of its information along
+such directions, so in the fragment pose graph the edges that do see them decide there. Where
+two or more are weak (degenerate): between consecutive frames the result takes the initial
+motion there; a keyframe loop closure (started from the odometry chain, no motion prior) is
+dropped, since a slid one that the line process cannot tell from a true one pulls the whole
+fragment.
 """
 from __future__ import annotations
 
@@ -26,7 +29,9 @@ import numpy as np
 import open3d as o3d
 
 from ..evaluation.pairs import rotation_error_degrees, translation_error
-from .degeneracy import keep_initial_in_weak_directions, point_to_plane_information, weak_directions
+from .degeneracy import (down_weight_weak_directions, is_degenerate,
+                         keep_initial_in_weak_directions, point_to_plane_information,
+                         weak_directions)
 from .inputs import RGBDSequence, read_frame
 from .numerics import quantize_information, quantize_transform
 from .photometric import photometric_residual
@@ -121,18 +126,20 @@ class CheckedOdometry:
         """Checked odometry (success, source -> target, information), quantised for
         reproducible files. `init_is_prior`: `init` is a motion prior, taken in degenerate
         directions; else (a loop closure started from a drifting chain) a degenerate result
-        cannot be verified and is a failure."""
+        cannot be verified and is a failure. The information is down-weighted along every
+        weak direction."""
         success, transformation, information = self.rgbd(source, target, init)
         if success:          # failures stay failures (the caller's rule)
             transformation, information = self._icp_checked(source, target, transformation,
                                                             information)
             weak = self._weak_directions(source, target, transformation)
-            if weak.shape[1] and init_is_prior:
+            if is_degenerate(weak) and init_is_prior:
                 transformation = keep_initial_in_weak_directions(transformation, init, weak)
                 self.degenerate += 1
-            elif weak.shape[1]:
+            elif is_degenerate(weak):
                 success = False
                 self.degenerate_rejected += 1
+            information = down_weight_weak_directions(information, weak)
         return success, quantize_transform(transformation), quantize_information(information)
 
     def _icp_checked(self, source: int, target: int, transformation: np.ndarray,
@@ -173,7 +180,8 @@ class CheckedOdometry:
 
     def _weak_directions(self, source: int, target: int, transformation: np.ndarray
                          ) -> np.ndarray:
-        """Motion directions the depth clouds do not constrain at `transformation` (6 x k)."""
+        """Motion directions the depth clouds do not constrain at `transformation` (6 x k,
+        k >= 0)."""
         min_eigenvalue = self.config["odometry_degenerate_eigenvalue"]
         if min_eigenvalue == 0:
             return np.zeros((6, 0))

@@ -44,7 +44,9 @@ PAIR_CACHE = "cache/pairs"
 # Part of every stage key: bumped when a stage's results change for the same settings
 # (a stage's key chains into all later stages, so those are redone too).
 PIPELINE_VERSION = "2"
-STAGE_VERSIONS = {"fragments": 3, "registration": 5}   # registration 5: ICP guard rule
+# fragments 4: odometry information down-weighted along weak directions; registration 5:
+# ICP guard rule.
+STAGE_VERSIONS = {"fragments": 4, "registration": 5}
 
 # The config keys each stage's result depends on (its resume key hashes them).
 STAGE_SETTINGS = {
