@@ -2,12 +2,15 @@
 
 Builds the fragment pose graph of frames [k * N, (k + 1) * N) (checked RGB-D odometry plus
 keyframe loop closures), optimises it as `reconstruct` does, and prints the position error of
-its worst and last frame with the first frame anchored to the ground truth, plus the
+its worst and last frame with the first frame anchored to the ground truth, the RMSE after
+rigid alignment (the fragment's part of the multiway benchmark's stage-1 floor), plus the
 fragment's odometry counts. Configs are compared in the same process, e.g. the
-degenerate-view fallback on and off:
+degenerate-view fallback on and off, or the weak-direction information share:
 
     python bench/fragment_drift.py ~/.cache/o3d_geotr/heldout-1000/synth-001-l_shape --fragment 6 \
         --config '{}' --config '{"odometry_degenerate_eigenvalue": 0}'
+    python bench/fragment_drift.py ~/.cache/o3d_geotr/heldout-1000/synth-002-multi_room \
+        --fragment 3 --config '{}' --config '{"odometry_weak_information_share": 1}'
 """
 from __future__ import annotations
 
@@ -21,6 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pipelines.evaluation.trajectory import absolute_trajectory_error  # noqa: E402
 from pipelines.io_formats import read_camera_poses_log  # noqa: E402
 from pipelines.reconstruction.config import load_config  # noqa: E402
 from pipelines.reconstruction.fragments import make_fragment_pose_graph  # noqa: E402
@@ -45,8 +49,11 @@ def fragment_drift(sequence_folder: Path, fragment: int, overrides: dict,
     errors = np.array([np.linalg.norm(np.asarray(node.pose)[:3, 3]
                                       - (world_to_first @ camera_to_world[frame])[:3, 3])
                        for node, frame in zip(optimized.nodes, frames)])
+    aligned = absolute_trajectory_error([node.pose for node in optimized.nodes],
+                                        [camera_to_world[frame] for frame in frames])
     return {"config": overrides, "worst_m": float(errors.max()), "last_m": float(errors[-1]),
-            "seconds": time.perf_counter() - start, **stats}
+            "aligned_rmse_m": aligned.ate_rmse, "seconds": time.perf_counter() - start,
+            **stats}
 
 
 def main() -> None:

@@ -101,5 +101,5 @@ def test_down_weighting_keeps_the_share_along_weak_directions_and_the_rest():
                                    strong.T @ information @ strong, rtol=1e-10)
         np.testing.assert_allclose(result, result.T, atol=1e-12)
         assert np.linalg.eigvalsh(result).min() > -1e-10
-    np.testing.assert_array_equal(down_weight_weak_directions(information, weak[:, :0]),
+    np.testing.assert_array_equal(down_weight_weak_directions(information, weak[:, :0], 0.01),
                                   information)

@@ -157,6 +157,12 @@ def test_real_frames_are_not_degenerate():
     assert odometry.degenerate == 0
 
 
+def test_weak_information_share_outside_0_1_is_a_config_error():
+    for share in (0, -0.5, 1.5, True):
+        with pytest.raises(ValueError, match="odometry_weak_information_share"):
+            load_config(None, {"odometry_weak_information_share": share})
+
+
 def test_negative_degenerate_eigenvalue_is_a_config_error():
     with pytest.raises(ValueError, match="odometry_degenerate_eigenvalue"):
         load_config(None, {"odometry_degenerate_eigenvalue": -0.1})

@@ -36,9 +36,12 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "odometry_degenerate_eigenvalue": 0.005,  # (new) motion directions whose point-to-plane
                                       # information per point is lower (mean squared residual
                                       # per metre / radian of motion) are taken from the
-                                      # initial motion between consecutive frames; keyframe
-                                      # loop closures with such directions are dropped
-                                      # (plain walls); 0: off
+                                      # initial motion between consecutive frames where 2
+                                      # or more are, keyframe loop closures with 2 or more
+                                      # are dropped (plain walls), and every odometry edge
+                                      # keeps a share of its information along them; 0: off
+    "odometry_weak_information_share": 0.01,  # (new) that share (degeneracy.py), in (0, 1];
+                                      # 1 keeps Open3D's information
     "frame_rate": 30.0,               # (new) Hz, for TUM timestamps (frame index / rate)
     # Stage 1: fragments
     "n_frames_per_fragment": 100,
@@ -120,6 +123,10 @@ def validate_config(config: Mapping[str, Any]) -> dict[str, Any]:
                              "ransac_max_iteration",
                              "preference_loop_closure_odometry",
                              "preference_loop_closure_registration"))
+    share = merged["odometry_weak_information_share"]
+    if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0 < share <= 1:
+        raise ValueError("config key 'odometry_weak_information_share' must lie in (0, 1] "
+                         f"(1: no down-weighting), got {share!r}")
     for key, what in (("odometry_icp_max_deviation", "the depth ICP check"),
                       ("odometry_degenerate_eigenvalue", "the degenerate-direction fallback")):
         value = merged[key]

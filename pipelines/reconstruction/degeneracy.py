@@ -20,6 +20,10 @@ and a degenerate odometry edge holds on to its motion prior against the loop clo
 do see the slide. Held-out synthetic sequences (BENCHMARKS.md, session 16): on multi_room
 fragment 3 three loop closures were 45 mm off, 42-44 mm of it along their one weak direction,
 and bent the fragment from 1.4 mm (odometry chain alone) to 6.9 mm; down-weighted, 0.8 mm.
+The share kept (`odometry_weak_information_share`): per-fragment error of the optimised
+fragment pose graph (held-out room 0, l_shape 6, multi_room 3 and 4; mm) for shares 1 (none
+taken), 0.01 (default), 0.001, 0.0001: 0.85 / 7.30 / 6.93 / 3.21, 0.86 / 6.11 / 0.84 / 2.97,
+0.86 / 6.03 / 1.34 / 3.18, 0.86 / 6.08 / 5.72 / 4.43 (nearly singular graphs).
 """
 from __future__ import annotations
 
@@ -36,11 +40,6 @@ from .information import point_to_plane_hessian
 # fragment by 8 cm), while with 2 or more weak directions odometry was off by 2.4-6.6 cm on
 # average and loop closures by 0.2-2 m.
 MIN_WEAK_DIRECTIONS = 2
-# The share of its information an edge keeps along a weak direction. Per-fragment error of
-# the optimised fragment pose graph (held-out room 0, l_shape 6, multi_room 3 and 4; mm) for
-# 1 (no down-weighting), 0.01, 0.001, 0.0001: 0.85 / 7.30 / 6.93 / 3.21, 0.86 / 6.11 / 0.84 /
-# 2.97, 0.86 / 6.03 / 1.34 / 3.18, 0.86 / 6.08 / 5.72 / 4.43 (nearly singular graphs).
-WEAK_INFORMATION_SHARE = 0.01
 
 
 def point_to_plane_information(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
@@ -65,7 +64,7 @@ def is_degenerate(weak: np.ndarray) -> bool:
 
 
 def down_weight_weak_directions(information: np.ndarray, weak: np.ndarray,
-                                share: float = WEAK_INFORMATION_SHARE) -> np.ndarray:
+                                share: float) -> np.ndarray:
     """`information` (6x6, the same motion coordinates as `weak`) keeping `share` of itself
     along the `weak` directions: S I S with S = 1 - (1 - sqrt(share)) W W^T, so that
     v^T I' v = share * v^T I v for v in the weak span and I' = I on its complement."""

@@ -52,6 +52,7 @@ STAGE_VERSIONS = {"fragments": 4, "registration": 5}
 STAGE_SETTINGS = {
     "fragments": ("depth_scale", "depth_min", "depth_max", "depth_diff_max", "odometry_init",
                   "odometry_icp_max_deviation", "odometry_degenerate_eigenvalue",
+                  "odometry_weak_information_share",
                   "n_frames_per_fragment", "n_keyframes_per_n_frame", "tsdf_cubic_size",
                   "sdf_trunc", "block_count", "preference_loop_closure_odometry",
                   "edge_prune_threshold"),
