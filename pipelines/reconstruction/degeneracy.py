@@ -23,7 +23,9 @@ and bent the fragment from 1.4 mm (odometry chain alone) to 6.9 mm; down-weighte
 The share kept (`odometry_weak_information_share`): per-fragment error of the optimised
 fragment pose graph (held-out room 0, l_shape 6, multi_room 3 and 4; mm) for shares 1 (none
 taken), 0.01 (default), 0.001, 0.0001: 0.85 / 7.30 / 6.93 / 3.21, 0.86 / 6.11 / 0.84 / 2.97,
-0.86 / 6.03 / 1.34 / 3.18, 0.86 / 6.08 / 5.72 / 4.43 (nearly singular graphs).
+0.86 / 6.03 / 1.34 / 3.18, 0.86 / 6.08 / 5.72 / 4.43 (nearly singular graphs). Not a win
+everywhere: multi_room fragment 5, whose wrong loop closures err along their second weakest
+direction, rose from 3.6 to 7.9 mm; multiway ATE fell on multi_room for every back-end.
 """
 from __future__ import annotations
 
