@@ -122,11 +122,8 @@ def validate_config(config: Mapping[str, Any]) -> dict[str, Any]:
                              "tsdf_cubic_size", "sdf_trunc", "block_count", "voxel_size",
                              "ransac_max_iteration",
                              "preference_loop_closure_odometry",
-                             "preference_loop_closure_registration"))
-    share = merged["odometry_weak_information_share"]
-    if isinstance(share, bool) or not isinstance(share, (int, float)) or not 0 < share <= 1:
-        raise ValueError("config key 'odometry_weak_information_share' must lie in (0, 1] "
-                         f"(1: no down-weighting), got {share!r}")
+                             "preference_loop_closure_registration",
+                             "odometry_weak_information_share"))
     for key, what in (("odometry_icp_max_deviation", "the depth ICP check"),
                       ("odometry_degenerate_eigenvalue", "the degenerate-direction fallback")):
         value = merged[key]
@@ -144,7 +141,8 @@ def validate_config(config: Mapping[str, Any]) -> dict[str, Any]:
             and (depth_max == "auto" or depth_min < depth_max)):
         raise ValueError(f"depth_min {depth_min!r} must be a number >= 0 and below depth_max "
                          f"{depth_max!r}")
-    for key in ("min_overlap_ratio", "edge_prune_threshold", "ransac_confidence"):
+    for key in ("min_overlap_ratio", "edge_prune_threshold", "ransac_confidence",
+                "odometry_weak_information_share"):
         if not 0 <= merged[key] <= 1:
             raise ValueError(f"config key {key!r} must lie in [0, 1], got {merged[key]!r}")
     return merged

@@ -15,11 +15,11 @@ agree the odometry result is kept (it also uses colour).
 Last, in motion directions the depth geometry does not constrain (point-to-plane information
 per correspondence below `odometry_degenerate_eigenvalue`, see `degeneracy.py`), a plain wall
 lets both estimates slide. Every result keeps only a small share of its information along
-such directions (`odometry_weak_information_share`), so in the fragment pose graph the edges that do see them decide there. Where
-two or more are weak (degenerate): between consecutive frames the result takes the initial
-motion there; a keyframe loop closure (started from the odometry chain, no motion prior) is
-dropped, since a slid one that the line process cannot tell from a true one pulls the whole
-fragment.
+such directions (`odometry_weak_information_share`), so in the fragment pose graph the edges
+that do see them decide there. Where two or more are weak (degenerate): between consecutive
+frames the result takes the initial motion there; a keyframe loop closure (started from the
+odometry chain, no motion prior) is dropped, since a slid one that the line process cannot
+tell from a true one pulls the whole fragment.
 """
 from __future__ import annotations
 
