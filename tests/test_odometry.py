@@ -142,7 +142,7 @@ def test_plain_wall_slide_is_taken_from_the_initial_motion(tmp_path, monkeypatch
         diagonals.append(np.diag(information))
         # as a loop closure (init from a chain, not a motion prior) it cannot be verified
         success, _, _ = odometry(0, 1, np.identity(4), init_is_prior=False)
-        assert success is (not degenerate) and odometry.degenerate_rejected == degenerate
+        assert success is (not degenerate) and odometry.weak_loop_closures == degenerate
     # the slide directions (rotation about z, x and y translation) keep 1 % of their
     # information, the tilts and the distance to the wall all of it
     np.testing.assert_allclose(diagonals[0] / diagonals[1], [1, 1, 0.01, 0.01, 0.01, 1],

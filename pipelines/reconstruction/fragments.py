@@ -74,7 +74,7 @@ def make_fragment_pose_graph(sequence: RGBDSequence, frames: range,
              "odometry_replaced_by_icp": rgbd_odometry.replaced,
              "odometry_icp_overruled_by_colour": rgbd_odometry.icp_overruled,
              "odometry_degenerate": rgbd_odometry.degenerate,
-             "keyframe_loop_closures_degenerate": rgbd_odometry.degenerate_rejected,
+             "keyframe_loop_closures_weak": rgbd_odometry.weak_loop_closures,
              "keyframe_loop_closures": count_loop_closures(pose_graph)}
     return pose_graph, stats
 

@@ -16,10 +16,12 @@ Last, in motion directions the depth geometry does not constrain (point-to-plane
 per correspondence below `odometry_degenerate_eigenvalue`, see `degeneracy.py`), a plain wall
 lets both estimates slide. Every result keeps only a small share of its information along
 such directions (`odometry_weak_information_share`), so in the fragment pose graph the edges
-that do see them decide there. Where two or more are weak (degenerate): between consecutive
-frames the result takes the initial motion there; a keyframe loop closure (started from the
-odometry chain, no motion prior) is dropped, since a slid one that the line process cannot
-tell from a true one pulls the whole fragment.
+that do see them decide there. Where two or more are weak (degenerate), a result between
+consecutive frames takes the initial motion there. A keyframe loop closure (started from the
+odometry chain, no motion prior) with any weak direction is dropped: a slid one that the line
+process cannot tell from a true one pulls the whole fragment, and its other directions are
+no better verified (held-out wrong loop closures erred along their second weakest direction
+too, see `degeneracy.py`).
 """
 from __future__ import annotations
 
@@ -95,7 +97,8 @@ class CheckedOdometry:
         self.replaced = 0    # results where depth ICP replaced the RGB-D odometry
         self.icp_overruled = 0  # disagreements where colour kept the RGB-D odometry
         self.degenerate = 0  # results with motion directions taken from the initial motion
-        self.degenerate_rejected = 0  # degenerate results without a motion prior: failures
+        self.weak_loop_closures = 0  # results without a motion prior with a weak direction:
+        #                              failures
 
     def _cloud(self, index: int) -> o3d.geometry.PointCloud:
         return _cached(self._clouds, index, CLOUD_CACHE_SIZE,
@@ -126,19 +129,19 @@ class CheckedOdometry:
         """Checked odometry (success, source -> target, information), quantised for
         reproducible files. `init_is_prior`: `init` is a motion prior, taken in degenerate
         directions; else (a loop closure started from a drifting chain) a degenerate result
-        cannot be verified and is a failure. The information is down-weighted along every
-        weak direction."""
+        with a weak direction cannot be verified and is a failure. The information is
+        down-weighted along every weak direction."""
         success, transformation, information = self.rgbd(source, target, init)
         if success:          # failures stay failures (the caller's rule)
             transformation, information = self._icp_checked(source, target, transformation,
                                                             information)
             weak = self._weak_directions(source, target, transformation)
-            if is_degenerate(weak) and init_is_prior:
+            if not init_is_prior and weak.shape[1]:
+                success = False
+                self.weak_loop_closures += 1
+            elif is_degenerate(weak):
                 transformation = keep_initial_in_weak_directions(transformation, init, weak)
                 self.degenerate += 1
-            elif is_degenerate(weak):
-                success = False
-                self.degenerate_rejected += 1
             information = down_weight_weak_directions(
                 information, weak, self.config["odometry_weak_information_share"])
         return success, quantize_transform(transformation), quantize_information(information)

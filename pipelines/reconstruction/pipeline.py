@@ -44,9 +44,9 @@ PAIR_CACHE = "cache/pairs"
 # Part of every stage key: bumped when a stage's results change for the same settings
 # (a stage's key chains into all later stages, so those are redone too).
 PIPELINE_VERSION = "2"
-# fragments 4: odometry information down-weighted along weak directions; registration 5:
-# ICP guard rule.
-STAGE_VERSIONS = {"fragments": 4, "registration": 5}
+# fragments 5: keyframe loop closures with a weak direction dropped (4: odometry information
+# down-weighted along weak directions); registration 5: ICP guard rule.
+STAGE_VERSIONS = {"fragments": 5, "registration": 5}
 
 # The config keys each stage's result depends on (its resume key hashes them).
 STAGE_SETTINGS = {
@@ -153,8 +153,7 @@ def make_fragments(run: _Run) -> dict[str, Any]:
             "odometry_icp_overruled_by_colour": sum(s["odometry_icp_overruled_by_colour"]
                                                     for s in stats),
             "odometry_degenerate": sum(s["odometry_degenerate"] for s in stats),
-            "keyframe_loop_closures_degenerate": sum(s["keyframe_loop_closures_degenerate"]
-                                                     for s in stats),
+            "keyframe_loop_closures_weak": sum(s["keyframe_loop_closures_weak"] for s in stats),
             "keyframe_loop_closures": sum(s["keyframe_loop_closures"] for s in stats),
             "keyframe_loop_closures_kept": sum(s["keyframe_loop_closures_kept"] for s in stats),
             "fragment_points": [s["points"] for s in stats]}
