@@ -107,17 +107,31 @@ def test_negative_deviation_is_a_config_error():
         load_config(None, {"odometry_icp_max_deviation": -1})
 
 
-def _plain_wall_sequence(folder: Path, frames: int = 2):
-    """`frames` identical views of a plain, uniformly grey wall 1.2 m ahead (PrimeSense
-    intrinsics): depth constrains only the distance to it and its two tilts."""
+def _uniform_grey_sequence(folder: Path, depth: np.ndarray, frames: int = 2):
+    """`frames` identical uniformly grey views with `depth` (mm, 480 x 640; PrimeSense
+    intrinsics)."""
     for name in ("color", "depth"):
         (folder / name).mkdir()
     color = np.full((480, 640, 3), 128, np.uint8)
-    depth = np.full((480, 640), 1200, np.uint16)
     for index in range(frames):
         o3d.io.write_image(str(folder / "color" / f"{index:06d}.png"), o3d.geometry.Image(color))
         o3d.io.write_image(str(folder / "depth" / f"{index:06d}.png"), o3d.geometry.Image(depth))
     return folder
+
+
+def _plain_wall_sequence(folder: Path):
+    """A plain wall 1.2 m ahead: depth constrains only the distance to it and its two tilts."""
+    return _uniform_grey_sequence(folder, np.full((480, 640), 1200, np.uint16))
+
+
+def _wall_and_floor_sequence(folder: Path):
+    """A plain wall 1.2 m ahead meeting a floor 0.2 m below the camera: depth leaves only the
+    slide along their common line (camera x) weak."""
+    rows = np.arange(480, dtype=float)[:, None] - 239.5
+    with np.errstate(divide="ignore"):
+        floor = np.where(rows > 0, 0.2 * 525.0 / rows, np.inf)
+    depth = np.minimum(1.2, floor) * np.ones((1, 640))
+    return _uniform_grey_sequence(folder, np.round(depth * 1000).astype(np.uint16))
 
 
 def test_plain_wall_slide_is_taken_from_the_initial_motion(tmp_path, monkeypatch):
@@ -219,3 +233,23 @@ def test_consecutive_odometry_starts_from_the_previous_motion(monkeypatch, mode)
 def test_unknown_odometry_init_is_a_config_error():
     with pytest.raises(ValueError, match="odometry_init 'zero' is not one of"):
         load_config(None, {"odometry_init": "zero"})
+
+
+def test_loop_closure_with_one_weak_direction_is_dropped_and_odometry_kept(tmp_path,
+                                                                           monkeypatch):
+    """Wall and floor leave one weak direction (not degenerate): odometry sliding 6 cm along
+    it is kept as it is, with 1 % of its information there; as a keyframe loop closure (no
+    motion prior) the same result is dropped."""
+    config = load_config(None, {})
+    sequence = discover_rgbd_sequence(_wall_and_floor_sequence(tmp_path), config)
+    slid = np.identity(4)
+    slid[0, 3] = 0.06
+    odometry = CheckedOdometry(sequence, config)
+    assert odometry._weak_directions(0, 1, slid).shape[1] == 1
+    monkeypatch.setattr(odometry, "rgbd", lambda s, t, init: (True, slid, np.identity(6)))
+    success, transformation, information = odometry(0, 1, np.identity(4))
+    assert success and odometry.degenerate == 0
+    assert transform_deviation(transformation, slid) < 0.005
+    assert information[3, 3] == pytest.approx(0.01, rel=0.05)   # x translation: 1 % kept
+    success, _, _ = odometry(0, 1, np.identity(4), init_is_prior=False)
+    assert not success and odometry.weak_loop_closures == 1

@@ -12,8 +12,9 @@ eigenvalue of the point-to-plane information matrix per correspondence, J = [q x
 target point q with normal n: the mean squared residual (m^2) a unit motion along that
 direction causes (a metre of translation; a radian of rotation, lever arms in metres).
 
-Every weak direction, also a single one, is down-weighted in the edge's information matrix
-(`down_weight_weak_directions`). Open3D's RGB-D odometry information is point-to-point: it
+Every weak direction, also a single one, is down-weighted in an odometry edge's information
+matrix (`down_weight_weak_directions`), and a keyframe loop closure with a weak direction is
+dropped (`odometry.py`). Open3D's RGB-D odometry information is point-to-point: it
 claims to know a slide along a plain wall as well as the distance to it, so in the fragment
 pose graph a keyframe loop closure that slid along such a wall outvotes the odometry chain,
 and a degenerate odometry edge holds on to its motion prior against the loop closures that
@@ -25,7 +26,11 @@ fragment pose graph (held-out room 0, l_shape 6, multi_room 3 and 4; mm) for sha
 taken), 0.01 (default), 0.001, 0.0001: 0.85 / 7.30 / 6.93 / 3.21, 0.86 / 6.11 / 0.84 / 2.97,
 0.86 / 6.03 / 1.34 / 3.18, 0.86 / 6.08 / 5.72 / 4.43 (nearly singular graphs). Not a win
 everywhere: multi_room fragment 5, whose wrong loop closures err along their second weakest
-direction, rose from 3.6 to 7.9 mm; multiway ATE fell on multi_room for every back-end.
+direction, rose from 3.6 to 7.9 mm. Dropping every keyframe loop closure with a weak
+direction (session 17) takes those away too: over all 20 fragments of the held-out
+multi_room and l_shape sequences the RMS of the fragments' own errors fell from 2.86 to
+1.30 mm and from 3.00 to 2.43 mm; 14 fragments better, 4 equal, 2 worse (multi_room 4 by
+0.27 mm, l_shape 4 by 0.01 mm); the demo's 5 fragments stay at 0.76 mm.
 """
 from __future__ import annotations
 
@@ -35,12 +40,11 @@ from scipy.spatial.transform import Rotation
 
 from .information import point_to_plane_hessian
 
-# A view counts as degenerate when at least this many directions are weak: a plain wall
-# leaves 2-3. A single weak direction is common where colour still pins the motion down
-# (held-out synthetic scans: such odometry results were within 1-18 mm, such keyframe loop
-# closures of the demo scan within 2.4 cm on average, and dropping them bent its last
-# fragment by 8 cm), while with 2 or more weak directions odometry was off by 2.4-6.6 cm on
-# average and loop closures by 0.2-2 m.
+# A view counts as degenerate -- a consecutive-frame result takes the initial motion in its
+# weak directions -- when at least this many directions are weak: a plain wall leaves 2-3. A
+# single weak direction is common where colour still pins the motion down (held-out
+# synthetic scans: such odometry results were within 1-18 mm), while with 2 or more weak
+# directions odometry was off by 2.4-6.6 cm on average.
 MIN_WEAK_DIRECTIONS = 2
 
 
