@@ -30,7 +30,9 @@ direction, rose from 3.6 to 7.9 mm. Dropping every keyframe loop closure with a 
 direction (session 17) takes those away too: over all 20 fragments of the held-out
 multi_room and l_shape sequences the RMS of the fragments' own errors fell from 2.86 to
 1.30 mm and from 3.00 to 2.43 mm; 14 fragments better, 4 equal, 2 worse (multi_room 4 by
-0.27 mm, l_shape 4 by 0.01 mm); the demo's 5 fragments stay at 0.76 mm.
+0.27 mm, l_shape 4 by 0.01 mm); the demo's 5 fragments stay at 0.76 mm. Not a win on the
+third sequence (room, checked after the rule was fixed): 7 fragments better by <= 0.12 mm,
+fragment 6 worse, 3.0 -> 5.2 mm, and its multiway ATE rose 22 % for every back-end.
 """
 from __future__ import annotations
 
