@@ -97,8 +97,7 @@ class CheckedOdometry:
         self.replaced = 0    # results where depth ICP replaced the RGB-D odometry
         self.icp_overruled = 0  # disagreements where colour kept the RGB-D odometry
         self.degenerate = 0  # results with motion directions taken from the initial motion
-        self.weak_loop_closures = 0  # results without a motion prior with a weak direction:
-        #                              failures
+        self.weak_loop_closures = 0  # loop closures (no prior) failed for a weak direction
 
     def _cloud(self, index: int) -> o3d.geometry.PointCloud:
         return _cached(self._clouds, index, CLOUD_CACHE_SIZE,
@@ -128,8 +127,8 @@ class CheckedOdometry:
                  ) -> tuple[bool, np.ndarray, np.ndarray]:
         """Checked odometry (success, source -> target, information), quantised for
         reproducible files. `init_is_prior`: `init` is a motion prior, taken in degenerate
-        directions; else (a loop closure started from a drifting chain) a degenerate result
-        with a weak direction cannot be verified and is a failure. The information is
+        directions; else (a loop closure started from a drifting chain) a result with a weak
+        direction cannot be verified and is a failure. The information is
         down-weighted along every weak direction."""
         success, transformation, information = self.rgbd(source, target, init)
         if success:          # failures stay failures (the caller's rule)
