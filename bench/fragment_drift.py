@@ -27,9 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pipelines.evaluation.trajectory import absolute_trajectory_error  # noqa: E402
 from pipelines.io_formats import read_camera_poses_log  # noqa: E402
 from pipelines.reconstruction.config import load_config  # noqa: E402
-from pipelines.reconstruction.fragments import make_fragment_pose_graph  # noqa: E402
+from pipelines.reconstruction.fragments import (  # noqa: E402
+    make_fragment_pose_graph, optimize_fragment_pose_graph)
 from pipelines.reconstruction.inputs import discover_rgbd_sequence  # noqa: E402
-from pipelines.reconstruction.optimization import optimize_pose_graph  # noqa: E402
 
 
 def fragment_drift(sequence_folder: Path, fragment: int, overrides: dict,
@@ -42,9 +42,7 @@ def fragment_drift(sequence_folder: Path, fragment: int, overrides: dict,
     frames = range(fragment * size, min((fragment + 1) * size, len(sequence)))
     start = time.perf_counter()
     pose_graph, stats = make_fragment_pose_graph(sequence, frames, config)
-    optimized = optimize_pose_graph(pose_graph, config["depth_diff_max"],
-                                    config["preference_loop_closure_odometry"],
-                                    config["edge_prune_threshold"])
+    optimized = optimize_fragment_pose_graph(pose_graph, config)
     world_to_first = np.linalg.inv(camera_to_world[frames.start])
     errors = np.array([np.linalg.norm(np.asarray(node.pose)[:3, 3]
                                       - (world_to_first @ camera_to_world[frame])[:3, 3])

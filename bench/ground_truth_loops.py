@@ -25,14 +25,14 @@ import open3d as o3d
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipelines.evaluation.trajectory import absolute_trajectory_error, rigid_alignment  # noqa: E402
+from pipelines.evaluation.trajectory import absolute_trajectory_error  # noqa: E402
 from pipelines.io_formats import read_camera_poses_log  # noqa: E402
 from pipelines.reconstruction.fragments import FRAGMENT_POINT_CLOUD, fragment_poses  # noqa: E402
 from pipelines.reconstruction.geometry_files import read_pose_graph  # noqa: E402
 from pipelines.reconstruction.inputs import read_fragment  # noqa: E402
-from pipelines.reconstruction.optimization import optimize_pose_graph  # noqa: E402
 from pipelines.reconstruction.pair_cache import PairCache  # noqa: E402
-from pipelines.reconstruction.pipeline import GLOBAL_POSE_GRAPH, REPORT  # noqa: E402
+from pipelines.reconstruction.pipeline import (  # noqa: E402
+    GLOBAL_POSE_GRAPH, REPORT, optimize_global_pose_graph)
 from pipelines.reconstruction.refinement import refine_pose_graph  # noqa: E402
 from pipelines.reconstruction.registration import verification_clouds, verify_pair  # noqa: E402
 from pipelines.reconstruction.scene import TRAJECTORY_LOG, compose_frame_poses  # noqa: E402
@@ -44,12 +44,8 @@ def true_placements(inner: list[list[np.ndarray]], starts: list[int],
                     camera_to_world: list[np.ndarray]) -> list[np.ndarray]:
     """Fragment-to-world pose of each fragment: its cameras' positions rigidly fitted to the
     ground truth of the same frames."""
-    placements = []
-    for poses, start in zip(inner, starts):
-        estimated = np.array([pose[:3, 3] for pose in poses])
-        truth = np.array([pose[:3, 3] for pose in camera_to_world[start:start + len(poses)]])
-        placements.append(rigid_alignment(estimated, truth))
-    return placements
+    return [absolute_trajectory_error(poses, camera_to_world[start:start + len(poses)]).alignment
+            for poses, start in zip(inner, starts)]
 
 
 def ground_truth_loop_graph(run_graph: reg.PoseGraph, clouds: list[o3d.geometry.PointCloud],
@@ -89,20 +85,15 @@ def evaluate_run(out: Path, camera_to_world: list[np.ndarray]) -> dict[str, floa
         poses = compose_frame_poses(fragment_world, inner)
         return 1000 * absolute_trajectory_error(poses, truth).ate_rmse
 
-    def optimize(graph: reg.PoseGraph) -> reg.PoseGraph:
-        return optimize_pose_graph(graph, 1.4 * config["voxel_size"],
-                                   config["preference_loop_closure_registration"],
-                                   config["edge_prune_threshold"])
-
     placements = true_placements(inner, [f * frames_per_fragment for f in nodes], camera_to_world)
     paths = [out / FRAGMENT_POINT_CLOUD.format(fragment) for fragment in nodes]
     clouds = [read_fragment(path) for path in paths]
     graph = ground_truth_loop_graph(read_pose_graph(out / GLOBAL_POSE_GRAPH), clouds,
                                     placements, config)
-    first = optimize(graph)
+    first = optimize_global_pose_graph(graph, config)
     with tempfile.TemporaryDirectory() as cache:
         refined, _ = refine_pose_graph(paths, clouds, first, config, PairCache(Path(cache)))
-    final = optimize(refined)
+    final = optimize_global_pose_graph(refined, config)
     run_poses = list(read_camera_poses_log(out / TRAJECTORY_LOG))
     return {"run": 1000 * absolute_trajectory_error(run_poses, truth).ate_rmse,
             "true_placements": ate(placements),

@@ -89,15 +89,21 @@ def integrate_frames(sequence: RGBDSequence, frames: range, poses: list[np.ndarr
         on_frame()
 
 
+def optimize_fragment_pose_graph(pose_graph: reg.PoseGraph,
+                                 config: Mapping[str, Any]) -> reg.PoseGraph:
+    """A fragment pose graph optimised with stage 1's settings (the input is not changed)."""
+    return optimize_pose_graph(pose_graph, config["depth_diff_max"],
+                               config["preference_loop_closure_odometry"],
+                               config["edge_prune_threshold"])
+
+
 def make_fragment(sequence: RGBDSequence, fragment_id: int, frames: range,
                   config: Mapping[str, Any], out: Path,
                   on_frame: Callable[[], None] = lambda: None) -> dict[str, Any]:
     """Write one fragment's raw and optimised pose graphs and its point cloud; return stats."""
     pose_graph, stats = make_fragment_pose_graph(sequence, frames, config)
     write_pose_graph(out / FRAGMENT_POSE_GRAPH.format(fragment_id), pose_graph)
-    optimized = optimize_pose_graph(pose_graph, config["depth_diff_max"],
-                                    config["preference_loop_closure_odometry"],
-                                    config["edge_prune_threshold"])
+    optimized = optimize_fragment_pose_graph(pose_graph, config)
     write_pose_graph(out / FRAGMENT_POSE_GRAPH_OPTIMIZED.format(fragment_id), optimized)
     volume = TSDFVolume(config, sequence)
     integrate_frames(sequence, frames, [node.pose for node in optimized.nodes], config, volume,

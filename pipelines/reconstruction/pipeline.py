@@ -197,11 +197,18 @@ def register(run: _Run) -> dict[str, Any]:
                       for e in edges]}
 
 
+def optimize_global_pose_graph(graph: o3d.pipelines.registration.PoseGraph,
+                               config: Mapping[str, Any]
+                               ) -> o3d.pipelines.registration.PoseGraph:
+    """A global (fragment-level) pose graph optimised with the settings of stages 3 and 4."""
+    return optimize_pose_graph(graph, 1.4 * config["voxel_size"],
+                               config["preference_loop_closure_registration"],
+                               config["edge_prune_threshold"])
+
+
 def _optimize(run: _Run, source: str, target: str) -> dict[str, Any]:
     graph = read_pose_graph(run.out / source)
-    optimized = optimize_pose_graph(graph, 1.4 * run.config["voxel_size"],
-                                    run.config["preference_loop_closure_registration"],
-                                    run.config["edge_prune_threshold"])
+    optimized = optimize_global_pose_graph(graph, run.config)
     write_pose_graph(run.out / target, optimized)
     return {"edges_in": len(graph.edges), "edges_out": len(optimized.edges),
             "loop_closures_pruned": count_loop_closures(graph) - count_loop_closures(optimized)}
