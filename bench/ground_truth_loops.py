@@ -14,7 +14,6 @@ every overlapping pair would get the last figure.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import sys
 import tempfile
@@ -36,6 +35,7 @@ from pipelines.reconstruction.pipeline import (  # noqa: E402
 from pipelines.reconstruction.refinement import refine_pose_graph  # noqa: E402
 from pipelines.reconstruction.registration import verification_clouds, verify_pair  # noqa: E402
 from pipelines.reconstruction.scene import TRAJECTORY_LOG, compose_frame_poses  # noqa: E402
+from run_table import print_run_table  # noqa: E402
 
 reg = o3d.pipelines.registration
 
@@ -102,20 +102,17 @@ def evaluate_run(out: Path, camera_to_world: list[np.ndarray]) -> dict[str, floa
             "ground_truth_loops_final": ate([np.asarray(n.pose) for n in final.nodes])}
 
 
+def _row(r: dict[str, float]) -> str:
+    return (f"{r['run']:.2f} | {r['true_placements']:.2f} | {r['loop_closures']} | "
+            f"{r['ground_truth_loops_first_optimization']:.2f} | "
+            f"{r['ground_truth_loops_final']:.2f}")
+
+
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("runs", nargs="+", type=Path, help="finished reconstruction folders")
-    parser.add_argument("--gt", type=Path, required=True, help="ground-truth Redwood .log")
-    args = parser.parse_args()
-    camera_to_world = list(read_camera_poses_log(args.gt))
-    print("| run | ATE run (mm) | true placements (mm) | gt loops | gt loops, 1st opt. (mm) | "
-          "gt loops, final (mm) |\n|---|---|---|---|---|---|")
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        for out in args.runs:
-            r = evaluate_run(out, camera_to_world)
-            print(f"| {out} | {r['run']:.2f} | {r['true_placements']:.2f} | {r['loop_closures']} "
-                  f"| {r['ground_truth_loops_first_optimization']:.2f} | "
-                  f"{r['ground_truth_loops_final']:.2f} |", flush=True)
+    print_run_table(__doc__.split("\n\n")[0],
+                    "| run | ATE run (mm) | true placements (mm) | gt loops | "
+                    "gt loops, 1st opt. (mm) | gt loops, final (mm) |\n|---|---|---|---|---|---|",
+                    evaluate_run, _row)
 
 
 if __name__ == "__main__":

@@ -46,7 +46,7 @@ from pipelines.reconstruction.backends import check_backend  # noqa: E402
 from pipelines.reconstruction.config import BACKENDS, load_config  # noqa: E402
 from pipelines.reconstruction.state import STATE_FOLDER  # noqa: E402
 
-STAGES = ("fragments", "registration", "optimization", "refinement", "scene")
+STAGES = ("fragments", "registration", "optimization", "refinement", "frames", "scene")
 WRONG_LOOP_CLOSURE = 0.1   # metres at 1 m (translation + rotation angle), see transform_deviation
 
 

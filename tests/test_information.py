@@ -4,8 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import open3d as o3d
+from scipy.optimize import minimize
+from scipy.spatial.transform import Rotation
 
-from pipelines.reconstruction.information import edge_information, point_to_plane_hessian
+from pipelines.reconstruction.information import (edge_information, point_to_plane_hessian,
+                                                  pose_graph_information)
 from pipelines.reconstruction.optimization import optimize_pose_graph
 
 reg = o3d.pipelines.registration
@@ -98,3 +101,49 @@ def test_the_pose_graph_takes_a_slide_from_the_edge_that_sees_it():
     plane = optimised_slide(edge_information(wall, wall, np.identity(4), 0.05)[0],
                             edge_information(corner, corner, np.identity(4), 0.05)[0])
     assert abs(plane - 0.1) < 0.005
+
+
+def _pose(rotvec, translation) -> np.ndarray:
+    pose = np.identity(4)
+    pose[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    pose[:3, 3] = translation
+    return pose
+
+
+def test_open3d_weighs_pose_graph_information_as_the_hessian_says():
+    """Two disagreeing edges between the same nodes, metres apart, with different
+    Hessians (of a motion in the target's coordinates: X_t^-1 X_s = exp(e) T). With
+    `pose_graph_information` Open3D's optimum is the minimum of sum e^T H e; with the raw
+    Hessians (as Open3D's reconstruction system) it is 9 mm off."""
+    rng = np.random.default_rng(4)
+    first = _pose([0.3, 0.1, 0.2], [1.0, 0.5, 0.2])
+    second = _pose([0.02, -0.03, 0.01], [0.05, -0.04, 0.03]) @ first
+    hessians = []
+    for _ in range(2):
+        a = rng.normal(size=(6, 6))
+        hessians.append(a @ a.T + 0.1 * np.identity(6))
+
+    def open3d_optimum(informations: list[np.ndarray]) -> np.ndarray:
+        graph = reg.PoseGraph()
+        graph.nodes.append(reg.PoseGraphNode(np.identity(4)))
+        graph.nodes.append(reg.PoseGraphNode(first))
+        for measured, information in zip((first, second), informations):
+            graph.edges.append(reg.PoseGraphEdge(1, 0, measured, information, uncertain=False))
+        return np.asarray(optimize_pose_graph(graph, 0.07, 5.0).nodes[1].pose)
+
+    def cost(x: np.ndarray) -> float:
+        pose = _pose(x[:3], x[3:])
+        total = 0.0
+        for measured, hessian in zip((first, second), hessians):
+            error = pose @ np.linalg.inv(measured)   # exp(e), e in the target's coordinates
+            e = np.concatenate([Rotation.from_matrix(error[:3, :3]).as_rotvec(), error[:3, 3]])
+            total += e @ hessian @ e
+        return total
+    start = np.concatenate([Rotation.from_matrix(first[:3, :3]).as_rotvec(), first[:3, 3]])
+    best = minimize(cost, start, method="BFGS", options={"gtol": 1e-12}).x
+    expected = _pose(best[:3], best[3:])
+    converted = open3d_optimum([pose_graph_information(h, t)
+                                for h, t in zip(hessians, (first, second))])
+    np.testing.assert_allclose(converted, expected, atol=1e-3)  # Open3D linearises
+    raw = open3d_optimum(hessians)
+    assert np.abs(raw - expected).max() > 0.01   # 19e-3 (8.6 mm in translation)

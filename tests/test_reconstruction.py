@@ -17,6 +17,9 @@ import pytest
 from pipelines import reconstruct
 from pipelines.evaluation.trajectory import evaluate_trajectory_files
 from pipelines.io_formats import read_camera_poses_log, read_trajectory_log
+from pipelines.reconstruction import pipeline
+from pipelines.reconstruction.fragments import fragment_poses
+from pipelines.reconstruction.scene import compose_frame_poses
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 FRAMES = SHARED / "data" / "rgbd_frames"
@@ -92,7 +95,10 @@ def test_outputs_and_report(run):
         "fragment_000.ply", "fragment_001.ply", "fragment_002.ply"]
     on_disk = json.loads((out / "report.json").read_text())
     assert on_disk["stages"].keys() == report["stages"].keys() == {
-        "fragments", "registration", "optimization", "refinement", "scene"}
+        "fragments", "registration", "optimization", "refinement", "frames", "scene"}
+    frames = o3d.io.read_pose_graph(str(out / "scene" / "frame_registration_optimized.json"))
+    assert len(frames.nodes) == on_disk["stages"]["frames"]["frames"] == 5
+    assert on_disk["frame_level_optimization_used"]
     registration = on_disk["stages"]["registration"]
     assert registration["odometry_edges"] == 2 and registration["loop_closure_candidates"] == 1
     assert registration["loop_closures_kept"] + registration["loop_closures_rejected"] == 1
@@ -122,6 +128,30 @@ def test_changed_backend_keeps_fragments_and_redoes_registration(run, tmp_path):
     assert report["stages"]["fragments"]["resumed"]
     assert not report["stages"]["registration"]["resumed"]
     assert report["stages"]["registration"]["backend"] == "fgr"
+
+
+@pytest.mark.parametrize("why", ["off", "too many frames"])
+def test_without_frame_level_optimization_the_scene_is_redone_only(run, tmp_path, monkeypatch,
+                                                                    why):
+    """Off, or a sequence longer than the dense solver's limit: the scene takes fragment pose
+    x frame-in-fragment pose, as before the stage."""
+    out, _ = run
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    if why == "off":
+        report = reconstruct(FRAMES, copy, {**CONFIG, "frame_level_optimization": False})
+    else:
+        monkeypatch.setattr(pipeline, "FRAME_GRAPH_MAX_FRAMES", 4)   # the scan has 5
+        report = reconstruct(FRAMES, copy, CONFIG)
+    assert all(report["stages"][name]["resumed"]
+               for name in ("fragments", "registration", "optimization", "refinement"))
+    assert "frames" not in report["stages"] and not report["stages"]["scene"]["resumed"]
+    assert not report["frame_level_optimization_used"]
+    final = o3d.io.read_pose_graph(str(copy / "scene" / "refined_registration_optimized.json"))
+    expected = compose_frame_poses([node.pose for node in final.nodes],
+                                   [fragment_poses(copy, i) for i in range(len(final.nodes))])
+    written = read_camera_poses_log(copy / "scene" / "trajectory.log")
+    np.testing.assert_allclose(np.stack(written), np.stack(expected), atol=1e-6)
 
 
 def test_loop_closure_discovery_redoes_refinement_only(run, tmp_path):

@@ -173,8 +173,9 @@ def test_config_defaults_aliases_and_errors(tmp_path):
         load_config(None, {"global_registration": "icp"})
     with pytest.raises(ValueError, match="n_frames_per_fragment"):
         load_config(None, {"n_frames_per_fragment": 0})
-    with pytest.raises(ValueError, match="discover_loop_closures.*true or false"):
-        load_config(None, {"discover_loop_closures": "yes"})
+    for key in ("discover_loop_closures", "frame_level_optimization"):
+        with pytest.raises(ValueError, match=f"{key}.*true or false"):
+            load_config(None, {key: "yes"})
     for depth_max in ("far", -1.0):
         with pytest.raises(ValueError, match="depth_max.*positive number of metres or \"auto\""):
             load_config(None, {"depth_max": depth_max})

@@ -66,6 +66,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
                                       # overlap by min_overlap_ratio under the optimised
                                       # poses (refinement.py); off: made most held-out
                                       # runs worse (BENCHMARKS.md, session 15)
+    "frame_level_optimization": True,  # (new) RGB-D input: a last, frame-level pose graph
+                                      # lets fragments bend where the fragment edges say so
+                                      # (frame_graph.py; BENCHMARKS.md, session 18)
     # Determinism
     "seed": 0,                        # (new)
 }
@@ -133,9 +136,9 @@ def validate_config(config: Mapping[str, Any]) -> dict[str, Any]:
                 "ransac_max_iteration", "seed"):
         if isinstance(merged[key], bool) or not isinstance(merged[key], int):
             raise ValueError(f"config key {key!r} must be an integer, got {merged[key]!r}")
-    if not isinstance(merged["discover_loop_closures"], bool):
-        raise ValueError("config key 'discover_loop_closures' must be true or false, got "
-                         f"{merged['discover_loop_closures']!r}")
+    for key in ("discover_loop_closures", "frame_level_optimization"):
+        if not isinstance(merged[key], bool):
+            raise ValueError(f"config key {key!r} must be true or false, got {merged[key]!r}")
     depth_min = merged["depth_min"]
     if not (isinstance(depth_min, (int, float)) and 0 <= depth_min
             and (depth_max == "auto" or depth_min < depth_max)):

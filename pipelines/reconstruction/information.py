@@ -8,6 +8,15 @@ sum J^T J, J = [q x n, n] per correspondence (target point q, normal n; rotation
 Open3D), is small exactly along such slides, so with it the other edges decide them.
 Held-out synthetic sequences, same fragments and edges (BENCHMARKS.md, session 10):
 multiway ATE fell 10-40 % for all three back-ends.
+
+That Hessian is of a motion applied in the target's coordinates. Open3D's pose graph
+measures an edge's residual in the source's coordinates instead (the linearised
+T^-1 X_t^-1 X_s, checked in tests/test_information.py), so the Hessian re-expressed there,
+Ad(T)^T H Ad(T) (`pose_graph_information`), is what its optimiser should weigh. Open3D's
+reconstruction system passes H itself: harmless between nearby frames, not between
+fragments metres apart. The fragment-level stages keep Open3D's convention (the conversion
+there made the held-out L-shaped room 11-18 % worse and multi_room 13-30 % better,
+BENCHMARKS.md, session 18); the frame-level graph (`frame_graph.py`) converts.
 """
 from __future__ import annotations
 
@@ -15,8 +24,31 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
-# Part of the cache key of every cached result that holds an information matrix.
+# Part of the cache key of every cached result that holds an information matrix (cached:
+# the target-side Hessian; `pose_graph_information` is applied where an edge is made).
 INFORMATION_RULE = "point-to-plane"
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """[v]x: the cross-product matrix, skew(a) @ b == np.cross(a, b)."""
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def adjoint(pose: np.ndarray) -> np.ndarray:
+    """Adjoint of a rigid transform for twists ordered (rotation, translation), as Open3D:
+    pose @ exp(xi) @ pose^-1 == exp(adjoint(pose) @ xi)."""
+    rotation, translation = pose[:3, :3], pose[:3, 3]
+    result = np.zeros((6, 6))
+    result[:3, :3] = result[3:, 3:] = rotation
+    result[3:, :3] = skew(translation) @ rotation
+    return result
+
+
+def pose_graph_information(hessian: np.ndarray, transformation: np.ndarray) -> np.ndarray:
+    """The information of an Open3D pose-graph edge source -> target (`transformation`)
+    from the Hessian of a motion in the target's coordinates (module docstring)."""
+    ad = adjoint(np.asarray(transformation))
+    return ad.T @ np.asarray(hessian) @ ad
 
 
 def point_to_plane_hessian(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,

@@ -6,6 +6,8 @@
 4. refinement    multi-scale (coloured) ICP of every kept edge (and, with
                  `discover_loop_closures`, of the pairs the optimised poses overlap), second
                  optimisation
+   frames        (RGB-D input, `frame_level_optimization`) a frame-level pose graph in
+                 which fragments bend where the fragment edges say so (`frame_graph.py`)
 5. scene         all frames fused with the final poses; mesh, points, .glb, trajectories
 Each stage resumes from what an interrupted run finished (see `state.py`, `pair_cache.py`).
 """
@@ -24,6 +26,7 @@ from .backends import check_backend
 from .config import read_config_file, unused_open3d_keys, validate_config
 from .fragments import (FRAGMENT_POINT_CLOUD, FRAGMENT_POSE_GRAPH_OPTIMIZED,
                         fragment_frame_ranges, fragment_poses, make_fragment)
+from .frame_graph import build_frame_pose_graph, optimize_frame_pose_graph
 from .geometry_files import read_pose_graph, write_pose_graph
 from .inputs import FragmentSet, RGBDSequence, discover_input, read_fragment
 from .odometry import CheckedOdometry
@@ -39,6 +42,12 @@ GLOBAL_POSE_GRAPH = "scene/global_registration.json"
 GLOBAL_POSE_GRAPH_OPTIMIZED = "scene/global_registration_optimized.json"
 REFINED_POSE_GRAPH = "scene/refined_registration.json"
 REFINED_POSE_GRAPH_OPTIMIZED = "scene/refined_registration_optimized.json"
+FRAME_POSE_GRAPH = "scene/frame_registration.json"
+FRAME_POSE_GRAPH_OPTIMIZED = "scene/frame_registration_optimized.json"
+# Open3D's pose-graph solver is dense (6N x 6N). Measured on this 2-core machine (a chain
+# with loop closures): 1000 frames 6.6 s and 1.2 GB peak, 1500 frames 17 s and 2.6 GB,
+# 2000 frames 34 s and 4.6 GB. Longer sequences keep the fragment-level poses.
+FRAME_GRAPH_MAX_FRAMES = 1500
 REPORT = "report.json"
 PAIR_CACHE = "cache/pairs"
 # Part of every stage key: bumped when a stage's results change for the same settings
@@ -63,8 +72,9 @@ STAGE_SETTINGS = {
                      "edge_prune_threshold"),
     "refinement": ("voxel_size", "icp_method", "preference_loop_closure_registration",
                    "edge_prune_threshold", "min_overlap_ratio", "discover_loop_closures"),
+    "frames": ("voxel_size", "depth_min", "depth_max"),
     "scene": ("tsdf_cubic_size", "sdf_trunc", "block_count", "depth_max", "depth_scale",
-              "frame_rate"),
+              "frame_rate", "frame_level_optimization"),
 }
 
 
@@ -232,15 +242,46 @@ def refine(run: _Run) -> dict[str, Any]:
             **_optimize(run, REFINED_POSE_GRAPH, REFINED_POSE_GRAPH_OPTIMIZED)}
 
 
+def _frame_level(run: _Run) -> bool:
+    """Whether the frames stage runs: RGB-D input, enabled, at most FRAME_GRAPH_MAX_FRAMES."""
+    return (isinstance(run.source, RGBDSequence) and run.config["frame_level_optimization"]
+            and len(run.source) <= FRAME_GRAPH_MAX_FRAMES)
+
+
+def optimize_frames(run: _Run) -> dict[str, Any]:
+    """Stage 4c: the frame-level pose graph from the final fragment-level graph, optimised."""
+    final = read_pose_graph(run.out / REFINED_POSE_GRAPH_OPTIMIZED)
+    inner = [read_pose_graph(run.out / FRAGMENT_POSE_GRAPH_OPTIMIZED.format(i))
+             for i in run.graph_nodes]
+    clouds = [run.clouds[i] for i in run.graph_nodes]
+    graph, anchors = build_frame_pose_graph(inner, final, clouds, run.source.intrinsic,
+                                            run.config, run.source.depth_max)
+    write_pose_graph(run.out / FRAME_POSE_GRAPH, graph)
+    optimized = optimize_frame_pose_graph(graph)
+    write_pose_graph(run.out / FRAME_POSE_GRAPH_OPTIMIZED, optimized)
+    shift = [np.linalg.norm(np.asarray(a.pose)[:3, 3] - np.asarray(b.pose)[:3, 3])
+             for a, b in zip(graph.nodes, optimized.nodes)]
+    return {"frames": len(graph.nodes), "edges": len(graph.edges),
+            "anchors": [[run.graph_nodes[edge.source_node_id], a,
+                         run.graph_nodes[edge.target_node_id], b]
+                        for edge, (a, b) in zip(final.edges, anchors)],
+            "frame_shift_m": {"max": round(float(max(shift)), 6),
+                              "rms": round(float(np.sqrt(np.mean(np.square(shift)))), 6)}}
+
+
 def integrate(run: _Run) -> dict[str, Any]:
-    """Stage 5: the scene from the final fragment poses."""
+    """Stage 5: the scene from the final frame poses (fragment poses for fragment input)."""
     final = read_pose_graph(run.out / REFINED_POSE_GRAPH_OPTIMIZED)
     fragment_world = [np.asarray(node.pose) for node in final.nodes]
     if isinstance(run.source, FragmentSet):
         return merge_fragments([run.clouds[i] for i in run.graph_nodes], fragment_world,
                                run.graph_nodes, run.config, run.out)
-    frames_in_fragments = [fragment_poses(run.out, i) for i in range(len(fragment_world))]
-    poses = compose_frame_poses(fragment_world, frames_in_fragments)
+    if _frame_level(run):
+        poses = [np.asarray(node.pose)
+                 for node in read_pose_graph(run.out / FRAME_POSE_GRAPH_OPTIMIZED).nodes]
+    else:
+        poses = compose_frame_poses(fragment_world, [fragment_poses(run.out, i)
+                                                     for i in range(len(fragment_world))])
     with run.bar("scene", len(poses)) as bar:
         return integrate_scene(run.source, poses, run.config, run.out, lambda: bar.update())
 
@@ -273,6 +314,8 @@ def reconstruct(input: str | Path, out: str | Path,
         run.stage("optimization", [GLOBAL_POSE_GRAPH_OPTIMIZED],
                   lambda: _optimize(run, GLOBAL_POSE_GRAPH, GLOBAL_POSE_GRAPH_OPTIMIZED))
         run.stage("refinement", [REFINED_POSE_GRAPH_OPTIMIZED], lambda: refine(run))
+        if _frame_level(run):
+            run.stage("frames", [FRAME_POSE_GRAPH_OPTIMIZED], lambda: optimize_frames(run))
         run.stage("scene", [SCENE_MESH, SCENE_POINTS, SCENE_GLB, TRAJECTORY_LOG,
                             TRAJECTORY_TUM], lambda: integrate(run))
     run.report.update({
@@ -281,9 +324,12 @@ def reconstruct(input: str | Path, out: str | Path,
         "ignored_config_keys": unused_open3d_keys(raw),
         "intrinsic": getattr(source, "intrinsic_source", None),
         "stale_temporary_files_removed": stale,
+        "frame_level_optimization_used": _frame_level(run),
         "outputs": {"mesh": SCENE_MESH, "points": SCENE_POINTS, "glb": SCENE_GLB,
                     "trajectory_log": TRAJECTORY_LOG, "trajectory_tum": TRAJECTORY_TUM,
                     "pose_graphs": [GLOBAL_POSE_GRAPH, GLOBAL_POSE_GRAPH_OPTIMIZED,
-                                    REFINED_POSE_GRAPH, REFINED_POSE_GRAPH_OPTIMIZED]}})
+                                    REFINED_POSE_GRAPH, REFINED_POSE_GRAPH_OPTIMIZED]
+                    + ([FRAME_POSE_GRAPH, FRAME_POSE_GRAPH_OPTIMIZED]
+                       if "frames" in run.report["stages"] else [])}})
     write_json_atomic(out / REPORT, run.report)
     return run.report

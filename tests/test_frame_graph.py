@@ -1,0 +1,153 @@
+"""Frame-level pose graph: edges re-expressed between anchor frames, fragments that bend."""
+from __future__ import annotations
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial.transform import Rotation
+
+from pipelines.reconstruction.frame_graph import (anchor_frame, frame_pose_graph,
+                                                  optimize_frame_pose_graph, reexpress_edge)
+from pipelines.reconstruction.information import point_to_plane_hessian, pose_graph_information
+
+reg = o3d.pipelines.registration
+
+
+def _pose(rng, translation_scale: float = 1.0, rotation_scale: float = 0.5) -> np.ndarray:
+    pose = np.identity(4)
+    pose[:3, :3] = Rotation.from_rotvec(rng.normal(0, rotation_scale, 3)).as_matrix()
+    pose[:3, 3] = rng.normal(0, translation_scale, 3)
+    return pose
+
+
+def _cloud(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+    if normals is not None:
+        cloud.normals = o3d.utility.Vector3dVector(normals)
+    return cloud
+
+
+def test_reexpressed_edge_is_the_pair_seen_from_the_anchor_cameras():
+    """The re-expressed edge equals the edge computed from scratch with both clouds in
+    their anchor cameras' coordinates: transformation and (Open3D-convention) information."""
+    rng = np.random.default_rng(0)
+    target_points = rng.uniform(-1, 1, (500, 3))
+    normals = rng.normal(size=(500, 3))
+    normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+    transformation = _pose(rng, 0.1)
+    source_points = (target_points - transformation[:3, 3]) @ transformation[:3, :3]
+    source_points += rng.normal(0, 0.002, source_points.shape)
+    source_frame, target_frame = _pose(rng), _pose(rng)
+    hessian, matched = point_to_plane_hessian(_cloud(source_points), _cloud(target_points, normals),
+                                              transformation, 0.02)
+    moved, information = reexpress_edge(transformation, hessian, source_frame, target_frame)
+
+    def in_camera(points: np.ndarray, frame: np.ndarray) -> np.ndarray:
+        return (points - frame[:3, 3]) @ frame[:3, :3]
+    direct, matched_direct = point_to_plane_hessian(
+        _cloud(in_camera(source_points, source_frame)),
+        _cloud(in_camera(target_points, target_frame), normals @ target_frame[:3, :3]),
+        moved, 0.02)
+    expected = pose_graph_information(direct, moved)
+    assert matched == matched_direct == 500
+    np.testing.assert_allclose(information, expected, rtol=1e-9,
+                               atol=1e-9 * np.abs(expected).max())
+    np.testing.assert_allclose(moved, np.linalg.inv(target_frame) @ transformation @ source_frame)
+
+
+def _chain(poses: list[np.ndarray], information: np.ndarray) -> reg.PoseGraph:
+    """A fragment graph: nodes `poses`, consecutive edges that agree with them."""
+    graph = reg.PoseGraph()
+    for pose in poses:
+        graph.nodes.append(reg.PoseGraphNode(pose))
+    for i in range(len(poses) - 1):
+        graph.edges.append(reg.PoseGraphEdge(i, i + 1, np.linalg.inv(poses[i + 1]) @ poses[i],
+                                             information, uncertain=False))
+    return graph
+
+
+def _frame_poses(graph: reg.PoseGraph) -> list[np.ndarray]:
+    return [np.asarray(node.pose) for node in graph.nodes]
+
+
+def test_stiff_fragments_reproduce_the_fragment_level_optimum():
+    rng = np.random.default_rng(1)
+    inner = [_chain([np.identity(4)] + [_pose(rng, 0.3) for _ in range(4)],
+                    np.diag(rng.uniform(1e3, 1e4, 6))) for _ in range(3)]
+    fragments = reg.PoseGraph()
+    placements = [np.identity(4), _pose(rng), _pose(rng)]
+    for pose in placements:
+        fragments.nodes.append(reg.PoseGraphNode(pose))
+    converted = reg.PoseGraph(fragments)    # the fragment-level problem, Open3D's convention
+    for s, t in [(0, 1), (1, 2), (0, 2)]:   # the loop disagrees with the chain by a few cm
+        measured = _pose(np.random.default_rng(s + 3 * t), 0.03, 0.02) @ np.linalg.inv(
+            placements[t]) @ placements[s]
+        spd = rng.normal(size=(6, 6))
+        hessian = spd @ spd.T + np.identity(6)
+        fragments.edges.append(reg.PoseGraphEdge(s, t, measured, hessian, uncertain=False))
+        converted.edges.append(reg.PoseGraphEdge(s, t, measured,
+                                                 pose_graph_information(hessian, measured),
+                                                 uncertain=False))
+    optimum = optimize_frame_pose_graph(converted)
+    anchors = [(4, 0), (2, 3), (1, 4)]
+    # started 1-2 cm away, so the frame-level fit has to find the optimum itself
+    start = reg.PoseGraph(fragments)
+    for k, node in enumerate(start.nodes):
+        if k:
+            node.pose = _pose(np.random.default_rng(10 + k), 0.01, 0.01) @ optimum.nodes[k].pose
+    frames = optimize_frame_pose_graph(frame_pose_graph(inner, start, anchors, stiffness=1e4))
+    expected = [np.asarray(f.pose) @ np.asarray(n.pose)
+                for f, graph in zip(optimum.nodes, inner) for n in graph.nodes]
+    np.testing.assert_allclose(np.stack(_frame_poses(frames)), np.stack(expected), atol=5e-4)
+    # soft fragments give up their shape to the disagreeing edges: a different solution
+    soft = optimize_frame_pose_graph(frame_pose_graph(inner, start, anchors, stiffness=1e-3))
+    assert np.abs(np.stack(_frame_poses(soft)) - np.stack(expected)).max() > 1e-3
+
+
+def _line(n: int, start: int) -> list[np.ndarray]:
+    poses = []
+    for i in range(start, start + n):
+        pose = np.identity(4)
+        pose[0, 3] = 0.1 * i
+        poses.append(pose)
+    return poses
+
+
+def test_a_fragment_bends_where_its_odometry_erred():
+    truth = _line(20, 0)
+    information = np.identity(6) * 1e4
+    first = _chain([np.linalg.inv(truth[0]) @ p for p in truth[:10]], information)
+    kinked = [np.linalg.inv(truth[10]) @ p for p in truth[10:]]
+    for pose in kinked[5:]:                 # odometry slid 5 cm sideways at step 4 -> 5,
+        pose[1, 3] += 0.05
+    second = _chain(kinked, information)
+    second.edges[4].information = information @ np.diag([1, 1, 1, 1, 0.01, 1])  # weakly held
+    fragments = reg.PoseGraph()
+    fragments.nodes.append(reg.PoseGraphNode(truth[0]))
+    fragments.nodes.append(reg.PoseGraphNode(truth[10]))
+    # fragment edges, true where their anchor frames are: odometry (fragment 0's end and
+    # fragment 1's start overlap) and a loop closure (fragment 1's end sees fragment 0's start)
+    for s, t, a, b in [(0, 1, 9, 0), (1, 0, 9, 0)]:
+        inner = ([first, second][s].nodes[a].pose, [first, second][t].nodes[b].pose)
+        true_frames = np.linalg.inv(truth[10 * t + b]) @ truth[10 * s + a]
+        measured = inner[1] @ true_frames @ np.linalg.inv(inner[0])
+        fragments.edges.append(reg.PoseGraphEdge(s, t, measured, information, uncertain=False))
+    graph = frame_pose_graph([first, second], fragments, [(9, 0), (9, 0)])
+    rigid_error = np.linalg.norm(np.asarray(graph.nodes[19].pose)[:3, 3] - truth[19][:3, 3])
+    bent = optimize_frame_pose_graph(graph)
+    errors = [np.linalg.norm(np.asarray(node.pose)[:3, 3] - pose[:3, 3])
+              for node, pose in zip(bent.nodes, truth)]
+    assert rigid_error > 0.049
+    assert max(errors[:15]) < 0.02 and errors[19] < 0.01
+
+
+def test_anchor_is_the_camera_that_sees_most_of_the_overlap():
+    intrinsic = o3d.camera.PinholeCameraIntrinsic(
+        o3d.camera.PinholeCameraIntrinsicParameters.PrimeSenseDefault)
+    ahead = np.array([[0.0, 0.0, 2.0], [0.1, 0.0, 2.0], [0.0, 0.1, 1.5]])
+    looking_back = np.identity(4)
+    looking_back[:3, :3] = Rotation.from_euler("y", 180, degrees=True).as_matrix()
+    too_close = np.identity(4)
+    too_close[2, 3] = 1.9                   # points 0.1 m ahead: below depth_min
+    cameras = [looking_back, too_close, np.identity(4), looking_back]
+    assert anchor_frame(ahead, cameras, intrinsic, 0.3, 3.0) == 2
+    assert anchor_frame(ahead, cameras[:2] + cameras[3:], intrinsic, 0.3, 3.0) == 1
