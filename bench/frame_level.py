@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pipelines.evaluation.trajectory import absolute_trajectory_error  # noqa: E402
 from pipelines.reconstruction.config import validate_config  # noqa: E402
 from pipelines.reconstruction.fragments import (  # noqa: E402
-    FRAGMENT_POINT_CLOUD, FRAGMENT_POSE_GRAPH_OPTIMIZED)
+    FRAGMENT_POINT_CLOUD, FRAGMENT_POSE_GRAPH_OPTIMIZED, fragment_frame_ranges)
 from pipelines.reconstruction.frame_graph import (  # noqa: E402
     build_frame_pose_graph, optimize_frame_pose_graph)
 from pipelines.reconstruction.geometry_files import read_pose_graph  # noqa: E402
@@ -44,8 +44,9 @@ def evaluate_run(out: Path, camera_to_world: list[np.ndarray]) -> dict[str, floa
              for k in range(len(graph.nodes))]
     clouds = [read_fragment(out / FRAGMENT_POINT_CLOUD.format(i)) for i in nodes]
     start = time.perf_counter()
+    ranges = fragment_frame_ranges(len(sequence), per_fragment)
     graph, _ = build_frame_pose_graph(inner, read_pose_graph(out / REFINED_POSE_GRAPH_OPTIMIZED),
-                                      clouds, sequence.intrinsic, config, sequence.depth_max)
+                                      clouds, sequence, [ranges[i] for i in nodes], config)
     optimized = optimize_frame_pose_graph(graph)
     seconds = time.perf_counter() - start
 

@@ -5,7 +5,8 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial.transform import Rotation
 
-from pipelines.reconstruction.frame_graph import (anchor_frame, frame_pose_graph,
+from pipelines.reconstruction.frame_graph import (BOUNDARY_ODOMETRY_SHARE, anchor_frame,
+                                                  frame_pose_graph,
                                                   optimize_frame_pose_graph, reexpress_edge)
 from pipelines.reconstruction.information import point_to_plane_hessian, pose_graph_information
 
@@ -151,3 +152,19 @@ def test_anchor_is_the_camera_that_sees_most_of_the_overlap():
     cameras = [looking_back, too_close, np.identity(4), looking_back]
     assert anchor_frame(ahead, cameras, intrinsic, 0.3, 3.0) == 2
     assert anchor_frame(ahead, cameras[:2] + cameras[3:], intrinsic, 0.3, 3.0) == 1
+
+
+def test_odometry_between_fragments_is_a_weak_link_from_last_to_first_frame():
+    information = np.identity(6) * 1e4
+    fragments = [_chain(_line(3, 3 * k), information) for k in range(3)]
+    placements = reg.PoseGraph()
+    for k in range(3):
+        placements.nodes.append(reg.PoseGraphNode(np.identity(4)))
+    step = np.linalg.inv(_line(1, 3)[0]) @ _line(1, 2)[0]
+    graph = frame_pose_graph(fragments, placements, [], [(0, step, information),
+                                                         (1, step, information)])
+    links = [(e.source_node_id, e.target_node_id, np.asarray(e.information))
+             for e in graph.edges][-2:]
+    assert [(s, t) for s, t, _ in links] == [(2, 3), (5, 6)]
+    for _, _, weak in links:
+        np.testing.assert_allclose(weak, BOUNDARY_ODOMETRY_SHARE * information)

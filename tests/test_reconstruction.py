@@ -98,6 +98,7 @@ def test_outputs_and_report(run):
         "fragments", "registration", "optimization", "refinement", "frames", "scene"}
     frames = o3d.io.read_pose_graph(str(out / "scene" / "frame_registration_optimized.json"))
     assert len(frames.nodes) == on_disk["stages"]["frames"]["frames"] == 5
+    assert on_disk["stages"]["frames"]["odometry_between_fragments"] == 2
     assert on_disk["frame_level_optimization_used"]
     registration = on_disk["stages"]["registration"]
     assert registration["odometry_edges"] == 2 and registration["loop_closure_candidates"] == 1

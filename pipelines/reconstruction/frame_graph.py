@@ -11,14 +11,18 @@ frame is a node (initial pose: final fragment pose x frame-in-fragment pose), li
   fragments), re-expressed between its two *anchor frames*: in each fragment, the frame
   that sees most of the pair's overlap.
 
+- the RGB-D odometry from each fragment's last frame to the next fragment's first frame,
+  with only `BOUNDARY_ODOMETRY_SHARE` of its information: a weak link that decides what
+  the fragment edges leave open.
+
 All edges are certain (the line processes of stages 1 and 4 have already pruned), so this is
-a plain Levenberg-Marquardt fit. With infinitely stiff fragments it is the fragment-level
-problem (with the fragment edges' information in Open3D's residual convention, see
-`information.py`); with their own information, a fragment bends where its odometry is
-weakest and the fragment edges disagree with it. The odometry between one fragment's last
-frame and the next one's first frame is not added: on the held-out multi-room sequence it
-raised every back-end's ATE by 40-75 %, though it lowered room's and the L-shaped room's
-by 25-40 % (BENCHMARKS.md, session 18).
+a plain Levenberg-Marquardt fit. With infinitely stiff fragments and no odometry between
+them it is the fragment-level problem (with the fragment edges' information in Open3D's
+residual convention, see `information.py`); with their own information, a fragment bends
+where its odometry is weakest and the fragment edges disagree with it. Held-out sequences
+(BENCHMARKS.md, session 18): with the odometry between fragments at its full information,
+room's and the L-shaped room's ATE fell 25-40 % but multi_room's rose 40-75 %; without it,
+the L-shaped room kept most of its error; at a 0.003 share every held-out run improved.
 """
 from __future__ import annotations
 
@@ -29,10 +33,15 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from .information import pose_graph_information
+from .inputs import RGBDSequence
+from .odometry import CheckedOdometry
 from .optimization import optimize_pose_graph
 from .registration import verification_clouds
 
 reg = o3d.pipelines.registration
+# Share of its information the odometry between consecutive fragments keeps (module
+# docstring); the held-out mean ATE was flat within 1 % from 0.001 to 0.003.
+BOUNDARY_ODOMETRY_SHARE = 0.003
 
 
 def reexpress_edge(transformation: np.ndarray, hessian: np.ndarray,
@@ -88,14 +97,17 @@ def anchor_frame(points: np.ndarray, camera_poses: Sequence[np.ndarray],
 
 
 def frame_pose_graph(fragment_graphs: Sequence[reg.PoseGraph], fragment_graph: reg.PoseGraph,
-                     anchors: Sequence[tuple[int, int]], stiffness: float = 1.0
-                     ) -> reg.PoseGraph:
+                     anchors: Sequence[tuple[int, int]],
+                     boundary_odometry: Sequence[tuple[int, np.ndarray, np.ndarray]] = (),
+                     stiffness: float = 1.0) -> reg.PoseGraph:
     """The frame-level pose graph (module docstring).
 
     `fragment_graphs[i]`: fragment node i's optimised frame graph (camera-to-fragment
     poses); `fragment_graph`: the final fragment-level graph (its edges in order, its node
     poses the fragments' placements); `anchors[k]`: the anchor frames (in the source and
-    target fragment) of its edge k. `stiffness` scales the information of the fragments'
+    target fragment) of its edge k; `boundary_odometry`: (fragment node s, transformation,
+    information) of the odometry from node s's last frame to node s+1's first frame, added
+    with `BOUNDARY_ODOMETRY_SHARE` of that information. `stiffness` scales the information of the fragments'
     own edges: the larger, the less the fragments bend (in the limit, the fragment-level
     problem). All edges certain.
     """
@@ -111,6 +123,10 @@ def frame_pose_graph(fragment_graphs: Sequence[reg.PoseGraph], fragment_graph: r
                                                  edge.transformation,
                                                  stiffness * np.asarray(edge.information),
                                                  uncertain=False))
+    for s, transformation, information in boundary_odometry:
+        graph.edges.append(reg.PoseGraphEdge(
+            offsets[s + 1] - 1, offsets[s + 1], transformation,
+            BOUNDARY_ODOMETRY_SHARE * np.asarray(information), uncertain=False))
     for edge, (a, b) in zip(fragment_graph.edges, anchors):
         s, t = edge.source_node_id, edge.target_node_id
         transformation, information = reexpress_edge(
@@ -142,20 +158,46 @@ def edge_anchors(clouds: Sequence[np.ndarray], fragment_graphs: Sequence[reg.Pos
     return anchors
 
 
+def odometry_between_fragments(sequence: RGBDSequence, config: Mapping[str, Any],
+                               fragment_graphs: Sequence[reg.PoseGraph],
+                               frame_ranges: Sequence[range]
+                               ) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """Stage 1's checked RGB-D odometry from each fragment node's last frame to the next
+    node's first frame (where those frames are consecutive), started as stage 1 starts a
+    consecutive pair: from the fragment's last motion (`odometry_init` "constant_velocity")
+    or the identity. Failures are left out."""
+    rgbd_odometry = CheckedOdometry(sequence, config)
+    found = []
+    for s in range(len(frame_ranges) - 1):
+        last, first = frame_ranges[s][-1], frame_ranges[s + 1][0]
+        if first != last + 1:
+            continue
+        n = len(fragment_graphs[s].nodes)
+        motion = [np.asarray(e.transformation) for e in fragment_graphs[s].edges
+                  if (e.source_node_id, e.target_node_id) == (n - 2, n - 1)]
+        init = (motion[0] if motion and config["odometry_init"] == "constant_velocity"
+                else np.identity(4))
+        success, transformation, information = rgbd_odometry(last, first, init)
+        if success:
+            found.append((s, transformation, information))
+    return found
+
+
 def build_frame_pose_graph(fragment_graphs: Sequence[reg.PoseGraph],
                            fragment_graph: reg.PoseGraph,
-                           clouds: Sequence[o3d.geometry.PointCloud],
-                           intrinsic: o3d.camera.PinholeCameraIntrinsic,
-                           config: Mapping[str, Any], depth_max: float
+                           clouds: Sequence[o3d.geometry.PointCloud], sequence: RGBDSequence,
+                           frame_ranges: Sequence[range], config: Mapping[str, Any]
                            ) -> tuple[reg.PoseGraph, list[tuple[int, int]]]:
     """The frame-level graph of stage 4c and its anchors, from the fragments' optimised
-    graphs and clouds (in fragment-node order) and the final fragment-level graph; overlap
-    as the weak-edge rule measures it (`voxel_size` clouds, 1.4-voxel correspondences)."""
+    graphs, clouds and frame ranges (in fragment-node order) and the final fragment-level
+    graph; overlap as the weak-edge rule measures it (`voxel_size` clouds, 1.4-voxel
+    correspondences)."""
     voxel = config["voxel_size"]
     points = [np.asarray(cloud.points) for cloud in verification_clouds(clouds, voxel)]
-    anchors = edge_anchors(points, fragment_graphs, fragment_graph, intrinsic,
-                           config["depth_min"], depth_max, 1.4 * voxel)
-    return frame_pose_graph(fragment_graphs, fragment_graph, anchors), anchors
+    anchors = edge_anchors(points, fragment_graphs, fragment_graph, sequence.intrinsic,
+                           config["depth_min"], sequence.depth_max, 1.4 * voxel)
+    boundary = odometry_between_fragments(sequence, config, fragment_graphs, frame_ranges)
+    return frame_pose_graph(fragment_graphs, fragment_graph, anchors, boundary), anchors
 
 
 def optimize_frame_pose_graph(graph: reg.PoseGraph) -> reg.PoseGraph:

@@ -72,7 +72,9 @@ STAGE_SETTINGS = {
                      "edge_prune_threshold"),
     "refinement": ("voxel_size", "icp_method", "preference_loop_closure_registration",
                    "edge_prune_threshold", "min_overlap_ratio", "discover_loop_closures"),
-    "frames": ("voxel_size", "depth_min", "depth_max"),
+    "frames": ("voxel_size", "depth_min", "depth_max", "depth_diff_max", "odometry_init",
+               "odometry_icp_max_deviation", "odometry_degenerate_eigenvalue",
+               "odometry_weak_information_share"),
     "scene": ("tsdf_cubic_size", "sdf_trunc", "block_count", "depth_max", "depth_scale",
               "frame_rate", "frame_level_optimization"),
 }
@@ -253,15 +255,19 @@ def optimize_frames(run: _Run) -> dict[str, Any]:
     final = read_pose_graph(run.out / REFINED_POSE_GRAPH_OPTIMIZED)
     inner = [read_pose_graph(run.out / FRAGMENT_POSE_GRAPH_OPTIMIZED.format(i))
              for i in run.graph_nodes]
-    clouds = [run.clouds[i] for i in run.graph_nodes]
-    graph, anchors = build_frame_pose_graph(inner, final, clouds, run.source.intrinsic,
-                                            run.config, run.source.depth_max)
+    ranges = fragment_frame_ranges(len(run.source), run.config["n_frames_per_fragment"])
+    graph, anchors = build_frame_pose_graph(inner, final,
+                                            [run.clouds[i] for i in run.graph_nodes],
+                                            run.source, [ranges[i] for i in run.graph_nodes],
+                                            run.config)
     write_pose_graph(run.out / FRAME_POSE_GRAPH, graph)
     optimized = optimize_frame_pose_graph(graph)
     write_pose_graph(run.out / FRAME_POSE_GRAPH_OPTIMIZED, optimized)
     shift = [np.linalg.norm(np.asarray(a.pose)[:3, 3] - np.asarray(b.pose)[:3, 3])
              for a, b in zip(graph.nodes, optimized.nodes)]
     return {"frames": len(graph.nodes), "edges": len(graph.edges),
+            "odometry_between_fragments": len(graph.edges) - len(final.edges) - sum(
+                len(g.edges) for g in inner),
             "anchors": [[run.graph_nodes[edge.source_node_id], a,
                          run.graph_nodes[edge.target_node_id], b]
                         for edge, (a, b) in zip(final.edges, anchors)],
