@@ -5,10 +5,11 @@ fragment's true placement is the rigid fit of its own camera trajectory to the g
 (what the stage-1 floor of `multiway.py` measures). Every non-consecutive fragment pair that
 overlaps by `min_overlap_ratio` at those placements gets a loop closure with the true relative
 pose (the weak-edge rule's information); the run's odometry edges stay. Then the pipeline's
-own first optimisation, refinement and second optimisation. Prints, per run folder, the ATE
-(mm) of the run itself, of the true placements (the floor), and of the ground-truth loop
-closures after the first optimisation and at the end: a back-end that returned the truth for
-every overlapping pair would get the last figure.
+own first optimisation, refinement, second optimisation and frame-level graph (stage 4c).
+Prints, per run folder, the ATE (mm) of the run itself, of the true placements (the floor),
+and of the ground-truth loop closures after the first optimisation, after the second and
+after the frame-level graph: a back-end that returned the truth for every overlapping pair
+would get the last figure.
 
     python bench/ground_truth_loops.py RUN_FOLDER [RUN_FOLDER ...] --gt SEQUENCE/trajectory.log
 """
@@ -26,9 +27,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipelines.evaluation.trajectory import absolute_trajectory_error  # noqa: E402
 from pipelines.io_formats import read_camera_poses_log  # noqa: E402
-from pipelines.reconstruction.fragments import FRAGMENT_POINT_CLOUD, fragment_poses  # noqa: E402
+from pipelines.reconstruction.config import validate_config  # noqa: E402
+from pipelines.reconstruction.fragments import (  # noqa: E402
+    FRAGMENT_POINT_CLOUD, FRAGMENT_POSE_GRAPH_OPTIMIZED, fragment_frame_ranges, fragment_poses)
+from pipelines.reconstruction.frame_graph import (  # noqa: E402
+    build_frame_pose_graph, optimize_frame_pose_graph)
 from pipelines.reconstruction.geometry_files import read_pose_graph  # noqa: E402
-from pipelines.reconstruction.inputs import read_fragment  # noqa: E402
+from pipelines.reconstruction.inputs import discover_rgbd_sequence, read_fragment  # noqa: E402
 from pipelines.reconstruction.pair_cache import PairCache  # noqa: E402
 from pipelines.reconstruction.pipeline import (  # noqa: E402
     GLOBAL_POSE_GRAPH, REPORT, optimize_global_pose_graph)
@@ -71,7 +76,7 @@ def ground_truth_loop_graph(run_graph: reg.PoseGraph, clouds: list[o3d.geometry.
 
 def evaluate_run(out: Path, camera_to_world: list[np.ndarray]) -> dict[str, float]:
     """ATE (mm) of the run, of the true placements, and of ground-truth loop closures after
-    the first optimisation and after refinement."""
+    the first optimisation, after refinement and after the frame-level graph."""
     report = json.loads((out / REPORT).read_text())
     config, nodes = report["config"], report["stages"]["registration"]["fragments_in_graph"]
     frames_per_fragment = config["n_frames_per_fragment"]
@@ -94,24 +99,34 @@ def evaluate_run(out: Path, camera_to_world: list[np.ndarray]) -> dict[str, floa
     with tempfile.TemporaryDirectory() as cache:
         refined, _ = refine_pose_graph(paths, clouds, first, config, PairCache(Path(cache)))
     final = optimize_global_pose_graph(refined, config)
+    settings = validate_config(config)
+    sequence = discover_rgbd_sequence(report["input"], settings)
+    ranges = fragment_frame_ranges(len(sequence), frames_per_fragment)
+    frame_graph, _ = build_frame_pose_graph(
+        [read_pose_graph(out / FRAGMENT_POSE_GRAPH_OPTIMIZED.format(i)) for i in nodes], final,
+        clouds, sequence, [ranges[i] for i in nodes], settings)
+    bent = optimize_frame_pose_graph(frame_graph)
     run_poses = list(read_camera_poses_log(out / TRAJECTORY_LOG))
     return {"run": 1000 * absolute_trajectory_error(run_poses, truth).ate_rmse,
             "true_placements": ate(placements),
             "loop_closures": sum(edge.uncertain for edge in graph.edges),
             "ground_truth_loops_first_optimization": ate([np.asarray(n.pose) for n in first.nodes]),
-            "ground_truth_loops_final": ate([np.asarray(n.pose) for n in final.nodes])}
+            "ground_truth_loops_final": ate([np.asarray(n.pose) for n in final.nodes]),
+            "ground_truth_loops_frame_level": 1000 * absolute_trajectory_error(
+                [np.asarray(n.pose) for n in bent.nodes], truth).ate_rmse}
 
 
 def _row(r: dict[str, float]) -> str:
     return (f"{r['run']:.2f} | {r['true_placements']:.2f} | {r['loop_closures']} | "
             f"{r['ground_truth_loops_first_optimization']:.2f} | "
-            f"{r['ground_truth_loops_final']:.2f}")
+            f"{r['ground_truth_loops_final']:.2f} | {r['ground_truth_loops_frame_level']:.2f}")
 
 
 def main() -> None:
     print_run_table(__doc__.split("\n\n")[0],
                     "| run | ATE run (mm) | true placements (mm) | gt loops | "
-                    "gt loops, 1st opt. (mm) | gt loops, final (mm) |\n|---|---|---|---|---|---|",
+                    "gt loops, 1st opt. (mm) | gt loops, 2nd opt. (mm) | "
+                    "gt loops, frame level (mm) |\n|---|---|---|---|---|---|---|",
                     evaluate_run, _row)
 
 

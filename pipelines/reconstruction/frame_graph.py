@@ -6,11 +6,10 @@ best where the fragments overlap, and only some frames of each see that overlap.
 frame is a node (initial pose: final fragment pose x frame-in-fragment pose), linked by
 
 - the edges of its fragment's optimised pose graph (RGB-D odometry and the kept keyframe
-  loop closures), as they are,
+  loop closures), as they are;
 - every edge of the final fragment-level graph (odometry and loop closures between
   fragments), re-expressed between its two *anchor frames*: in each fragment, the frame
-  that sees most of the pair's overlap.
-
+  that sees most of the pair's overlap;
 - the RGB-D odometry from each fragment's last frame to the next fragment's first frame,
   with only `BOUNDARY_ODOMETRY_SHARE` of its information: a weak link that decides what
   the fragment edges leave open.
@@ -21,8 +20,9 @@ them it is the fragment-level problem (with the fragment edges' information in O
 residual convention, see `information.py`); with their own information, a fragment bends
 where its odometry is weakest and the fragment edges disagree with it. Held-out sequences
 (BENCHMARKS.md, session 18): with the odometry between fragments at its full information,
-room's and the L-shaped room's ATE fell 25-40 % but multi_room's rose 40-75 %; without it,
-the L-shaped room kept most of its error; at a 0.003 share every held-out run improved.
+room's and the L-shaped room's ATE fell by about 30 % against none, but multi_room's rose by
+65-75 %; without it, the L-shaped room kept most of its error; at a 0.003 share every
+held-out run improved on the fragment-level result.
 """
 from __future__ import annotations
 
