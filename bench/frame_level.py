@@ -16,44 +16,34 @@ import time
 from pathlib import Path
 
 import numpy as np
-import open3d as o3d
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipelines.evaluation.trajectory import absolute_trajectory_error  # noqa: E402
-from pipelines.reconstruction.config import validate_config  # noqa: E402
 from pipelines.reconstruction.fragments import (  # noqa: E402
-    FRAGMENT_POINT_CLOUD, FRAGMENT_POSE_GRAPH_OPTIMIZED, fragment_frame_ranges)
-from pipelines.reconstruction.frame_graph import (  # noqa: E402
-    build_frame_pose_graph, optimize_frame_pose_graph)
+    FRAGMENT_POINT_CLOUD, fragment_frame_ranges)
 from pipelines.reconstruction.geometry_files import read_pose_graph  # noqa: E402
-from pipelines.reconstruction.inputs import discover_rgbd_sequence, read_fragment  # noqa: E402
+from pipelines.reconstruction.inputs import read_fragment  # noqa: E402
 from pipelines.reconstruction.pipeline import REFINED_POSE_GRAPH_OPTIMIZED, REPORT  # noqa: E402
-from run_table import print_run_table  # noqa: E402
+from run_table import frame_level_poses, print_run_table  # noqa: E402
 
 
 def evaluate_run(out: Path, camera_to_world: list[np.ndarray]) -> dict[str, float]:
     """ATE (mm) before and after the frame-level stage, and the stage's seconds."""
     report = json.loads((out / REPORT).read_text())
-    config = validate_config(report["config"])   # runs older than a key get its default
     nodes = report["stages"]["registration"]["fragments_in_graph"]
-    sequence = discover_rgbd_sequence(report["input"], config)
-    inner = [read_pose_graph(out / FRAGMENT_POSE_GRAPH_OPTIMIZED.format(i)) for i in nodes]
-    per_fragment = config["n_frames_per_fragment"]
-    truth = [camera_to_world[i * per_fragment + k] for i, graph in zip(nodes, inner)
-             for k in range(len(graph.nodes))]
+    frames = [frame for i in nodes
+              for frame in fragment_frame_ranges(len(camera_to_world),
+                                                 report["config"]["n_frames_per_fragment"])[i]]
+    truth = [camera_to_world[frame] for frame in frames]
     clouds = [read_fragment(out / FRAGMENT_POINT_CLOUD.format(i)) for i in nodes]
     start = time.perf_counter()
-    ranges = fragment_frame_ranges(len(sequence), per_fragment)
-    graph, _ = build_frame_pose_graph(inner, read_pose_graph(out / REFINED_POSE_GRAPH_OPTIMIZED),
-                                      clouds, sequence, [ranges[i] for i in nodes], config)
-    optimized = optimize_frame_pose_graph(graph)
+    before, after = frame_level_poses(out, report,
+                                      read_pose_graph(out / REFINED_POSE_GRAPH_OPTIMIZED), clouds)
     seconds = time.perf_counter() - start
-
-    def ate(poses: o3d.pipelines.registration.PoseGraph) -> float:
-        return 1000 * absolute_trajectory_error([np.asarray(n.pose) for n in poses.nodes],
-                                                truth).ate_rmse
-    return {"fragment_level": ate(graph), "frame_level": ate(optimized), "seconds": seconds}
+    return {"fragment_level": 1000 * absolute_trajectory_error(before, truth).ate_rmse,
+            "frame_level": 1000 * absolute_trajectory_error(after, truth).ate_rmse,
+            "seconds": seconds}
 
 
 def _row(r: dict[str, float]) -> str:
@@ -64,8 +54,8 @@ def _row(r: dict[str, float]) -> str:
 
 def main() -> None:
     print_run_table(__doc__.split("\n\n")[0],
-                    "| run | ATE fragment-level (mm) | ATE frame-level (mm) | change | stage (s) |\n"
-                    "|---|---|---|---|---|", evaluate_run, _row)
+                    "| run | ATE fragment-level (mm) | ATE frame-level (mm) | change | "
+                    "stage (s) |\n|---|---|---|---|---|", evaluate_run, _row)
 
 
 if __name__ == "__main__":

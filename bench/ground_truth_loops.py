@@ -27,20 +27,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipelines.evaluation.trajectory import absolute_trajectory_error  # noqa: E402
 from pipelines.io_formats import read_camera_poses_log  # noqa: E402
-from pipelines.reconstruction.config import validate_config  # noqa: E402
-from pipelines.reconstruction.fragments import (  # noqa: E402
-    FRAGMENT_POINT_CLOUD, FRAGMENT_POSE_GRAPH_OPTIMIZED, fragment_frame_ranges, fragment_poses)
-from pipelines.reconstruction.frame_graph import (  # noqa: E402
-    build_frame_pose_graph, optimize_frame_pose_graph)
+from pipelines.reconstruction.fragments import FRAGMENT_POINT_CLOUD, fragment_poses  # noqa: E402
 from pipelines.reconstruction.geometry_files import read_pose_graph  # noqa: E402
-from pipelines.reconstruction.inputs import discover_rgbd_sequence, read_fragment  # noqa: E402
+from pipelines.reconstruction.inputs import read_fragment  # noqa: E402
 from pipelines.reconstruction.pair_cache import PairCache  # noqa: E402
 from pipelines.reconstruction.pipeline import (  # noqa: E402
     GLOBAL_POSE_GRAPH, REPORT, optimize_global_pose_graph)
 from pipelines.reconstruction.refinement import refine_pose_graph  # noqa: E402
 from pipelines.reconstruction.registration import verification_clouds, verify_pair  # noqa: E402
 from pipelines.reconstruction.scene import TRAJECTORY_LOG, compose_frame_poses  # noqa: E402
-from run_table import print_run_table  # noqa: E402
+from run_table import frame_level_poses, print_run_table  # noqa: E402
 
 reg = o3d.pipelines.registration
 
@@ -99,13 +95,7 @@ def evaluate_run(out: Path, camera_to_world: list[np.ndarray]) -> dict[str, floa
     with tempfile.TemporaryDirectory() as cache:
         refined, _ = refine_pose_graph(paths, clouds, first, config, PairCache(Path(cache)))
     final = optimize_global_pose_graph(refined, config)
-    settings = validate_config(config)
-    sequence = discover_rgbd_sequence(report["input"], settings)
-    ranges = fragment_frame_ranges(len(sequence), frames_per_fragment)
-    frame_graph, _ = build_frame_pose_graph(
-        [read_pose_graph(out / FRAGMENT_POSE_GRAPH_OPTIMIZED.format(i)) for i in nodes], final,
-        clouds, sequence, [ranges[i] for i in nodes], settings)
-    bent = optimize_frame_pose_graph(frame_graph)
+    _, bent = frame_level_poses(out, report, final, clouds)
     run_poses = list(read_camera_poses_log(out / TRAJECTORY_LOG))
     return {"run": 1000 * absolute_trajectory_error(run_poses, truth).ate_rmse,
             "true_placements": ate(placements),
@@ -113,7 +103,7 @@ def evaluate_run(out: Path, camera_to_world: list[np.ndarray]) -> dict[str, floa
             "ground_truth_loops_first_optimization": ate([np.asarray(n.pose) for n in first.nodes]),
             "ground_truth_loops_final": ate([np.asarray(n.pose) for n in final.nodes]),
             "ground_truth_loops_frame_level": 1000 * absolute_trajectory_error(
-                [np.asarray(n.pose) for n in bent.nodes], truth).ate_rmse}
+                bent, truth).ate_rmse}
 
 
 def _row(r: dict[str, float]) -> str:

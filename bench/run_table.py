@@ -1,6 +1,7 @@
-"""Shared command line of the benches that measure finished reconstruction folders against a
-ground-truth trajectory: `SCRIPT RUN_FOLDER [RUN_FOLDER ...] --gt SEQUENCE/trajectory.log`,
-one Markdown table row per run."""
+"""Shared by the benches that measure finished reconstruction folders against a ground-truth
+trajectory: their command line (`SCRIPT RUN_FOLDER [RUN_FOLDER ...] --gt
+SEQUENCE/trajectory.log`, one Markdown table row per run) and the frame-level stage rebuilt
+from a run's stored files."""
 from __future__ import annotations
 
 import argparse
@@ -11,6 +12,13 @@ import numpy as np
 import open3d as o3d
 
 from pipelines.io_formats import read_camera_poses_log
+from pipelines.reconstruction.config import validate_config
+from pipelines.reconstruction.fragments import (FRAGMENT_POSE_GRAPH_OPTIMIZED,
+                                                fragment_frame_ranges)
+from pipelines.reconstruction.frame_graph import (build_frame_pose_graph,
+                                                  optimize_frame_pose_graph)
+from pipelines.reconstruction.geometry_files import read_pose_graph
+from pipelines.reconstruction.inputs import discover_rgbd_sequence
 
 
 def print_run_table(description: str, header: str,
@@ -27,3 +35,22 @@ def print_run_table(description: str, header: str,
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         for out in args.runs:
             print(f"| {out} | {row(evaluate(out, camera_to_world))} |", flush=True)
+
+
+def frame_level_poses(out: Path, report: dict[str, Any],
+                      fragment_graph: o3d.pipelines.registration.PoseGraph,
+                      clouds: list[o3d.geometry.PointCloud]
+                      ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Stage 4c on finished run `out` (its `report`), from `fragment_graph` (final
+    fragment-level graph) and the fragments' `clouds` in node order: the frame poses before
+    and after the frame-level optimisation. Runs older than a config key get its default."""
+    config = validate_config(report["config"])
+    nodes = report["stages"]["registration"]["fragments_in_graph"]
+    sequence = discover_rgbd_sequence(report["input"], config)
+    ranges = fragment_frame_ranges(len(sequence), config["n_frames_per_fragment"])
+    graph, _ = build_frame_pose_graph(
+        [read_pose_graph(out / FRAGMENT_POSE_GRAPH_OPTIMIZED.format(i)) for i in nodes],
+        fragment_graph, clouds, sequence, [ranges[i] for i in nodes], config)
+    optimized = optimize_frame_pose_graph(graph)
+    return ([np.asarray(n.pose) for n in graph.nodes],
+            [np.asarray(n.pose) for n in optimized.nodes])

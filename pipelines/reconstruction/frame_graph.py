@@ -107,9 +107,9 @@ def frame_pose_graph(fragment_graphs: Sequence[reg.PoseGraph], fragment_graph: r
     poses the fragments' placements); `anchors[k]`: the anchor frames (in the source and
     target fragment) of its edge k; `boundary_odometry`: (fragment node s, transformation,
     information) of the odometry from node s's last frame to node s+1's first frame, added
-    with `BOUNDARY_ODOMETRY_SHARE` of that information. `stiffness` scales the information of the fragments'
-    own edges: the larger, the less the fragments bend (in the limit, the fragment-level
-    problem). All edges certain.
+    with `BOUNDARY_ODOMETRY_SHARE` of that information. `stiffness` scales the information
+    of the fragments' own edges: the larger, the less the fragments bend (in the limit, the
+    fragment-level problem). All edges certain.
     """
     offsets = np.concatenate([[0], np.cumsum([len(g.nodes) for g in fragment_graphs])])
     graph = reg.PoseGraph()
@@ -145,16 +145,15 @@ def edge_anchors(clouds: Sequence[np.ndarray], fragment_graphs: Sequence[reg.Pos
     """Anchor frames of every edge of `fragment_graph`: in each of its two fragments (points
     `clouds`, frames `fragment_graphs`), the frame that sees most of the points that the
     edge's transformation brings within `distance` of the other fragment."""
+    cameras = [[np.asarray(n.pose) for n in graph.nodes] for graph in fragment_graphs]
     anchors = []
     for edge in fragment_graph.edges:
         s, t = edge.source_node_id, edge.target_node_id
         transformation = np.asarray(edge.transformation)
-        cameras_s = [np.asarray(n.pose) for n in fragment_graphs[s].nodes]
-        cameras_t = [np.asarray(n.pose) for n in fragment_graphs[t].nodes]
         in_s = overlap_points(clouds[s], clouds[t], transformation, distance)
         in_t = overlap_points(clouds[t], clouds[s], np.linalg.inv(transformation), distance)
-        anchors.append((anchor_frame(in_s, cameras_s, intrinsic, depth_min, depth_max),
-                        anchor_frame(in_t, cameras_t, intrinsic, depth_min, depth_max)))
+        anchors.append((anchor_frame(in_s, cameras[s], intrinsic, depth_min, depth_max),
+                        anchor_frame(in_t, cameras[t], intrinsic, depth_min, depth_max)))
     return anchors
 
 
