@@ -17,7 +17,6 @@ import pytest
 from pipelines import reconstruct
 from pipelines.evaluation.trajectory import evaluate_trajectory_files
 from pipelines.io_formats import read_camera_poses_log, read_trajectory_log
-from pipelines.reconstruction import pipeline
 from pipelines.reconstruction.fragments import fragment_poses
 from pipelines.reconstruction.scene import compose_frame_poses
 
@@ -131,19 +130,12 @@ def test_changed_backend_keeps_fragments_and_redoes_registration(run, tmp_path):
     assert report["stages"]["registration"]["backend"] == "fgr"
 
 
-@pytest.mark.parametrize("why", ["off", "too many frames"])
-def test_without_frame_level_optimization_the_scene_is_redone_only(run, tmp_path, monkeypatch,
-                                                                    why):
-    """Off, or a sequence longer than the dense solver's limit: the scene takes fragment pose
-    x frame-in-fragment pose, as before the stage."""
+def test_without_frame_level_optimization_the_scene_is_redone_only(run, tmp_path):
+    """Off: the scene takes fragment pose x frame-in-fragment pose, as before the stage."""
     out, _ = run
     copy = tmp_path / "copy"
     shutil.copytree(out, copy)
-    if why == "off":
-        report = reconstruct(FRAMES, copy, {**CONFIG, "frame_level_optimization": False})
-    else:
-        monkeypatch.setattr(pipeline, "FRAME_GRAPH_MAX_FRAMES", 4)   # the scan has 5
-        report = reconstruct(FRAMES, copy, CONFIG)
+    report = reconstruct(FRAMES, copy, {**CONFIG, "frame_level_optimization": False})
     assert all(report["stages"][name]["resumed"]
                for name in ("fragments", "registration", "optimization", "refinement"))
     assert "frames" not in report["stages"] and not report["stages"]["scene"]["resumed"]

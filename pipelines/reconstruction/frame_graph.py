@@ -15,7 +15,7 @@ frame is a node (initial pose: final fragment pose x frame-in-fragment pose), li
   the fragment edges leave open.
 
 All edges are certain (the line processes of stages 1 and 4 have already pruned), so this is
-a plain Levenberg-Marquardt fit. With infinitely stiff fragments and no odometry between
+a plain Levenberg-Marquardt fit, solved sparsely so that scans of thousands of frames fit. With infinitely stiff fragments and no odometry between
 them it is the fragment-level problem (with the fragment edges' information in Open3D's
 residual convention, see `information.py`); with their own information, a fragment bends
 where its odometry is weakest and the fragment edges disagree with it. Held-out sequences
@@ -35,8 +35,8 @@ from scipy.spatial import cKDTree
 from .information import pose_graph_information
 from .inputs import RGBDSequence
 from .odometry import CheckedOdometry
-from .optimization import optimize_pose_graph
 from .registration import verification_clouds
+from .sparse_optimization import optimize_pose_graph_sparse
 
 reg = o3d.pipelines.registration
 # Share of its information the odometry between consecutive fragments keeps (module
@@ -200,7 +200,6 @@ def build_frame_pose_graph(fragment_graphs: Sequence[reg.PoseGraph],
 
 
 def optimize_frame_pose_graph(graph: reg.PoseGraph) -> reg.PoseGraph:
-    """Levenberg-Marquardt on the all-certain frame graph, frame 0 fixed (the line-process
-    settings play no part without uncertain edges)."""
-    return optimize_pose_graph(graph, max_correspondence_distance=1.0,
-                               preference_loop_closure=1.0, edge_prune_threshold=0.0)
+    """Sparse Levenberg-Marquardt on the all-certain frame graph, frame 0 fixed: Open3D's
+    objective without its dense 6N x 6N matrix (`sparse_optimization.py`)."""
+    return optimize_pose_graph_sparse(graph, reference_node=0)

@@ -44,18 +44,15 @@ REFINED_POSE_GRAPH = "scene/refined_registration.json"
 REFINED_POSE_GRAPH_OPTIMIZED = "scene/refined_registration_optimized.json"
 FRAME_POSE_GRAPH = "scene/frame_registration.json"
 FRAME_POSE_GRAPH_OPTIMIZED = "scene/frame_registration_optimized.json"
-# Open3D's pose-graph solver is dense (6N x 6N). Measured on this 2-core machine (a chain
-# with loop closures): 1000 frames 6.6 s and 1.2 GB peak, 1500 frames 17 s and 2.6 GB,
-# 2000 frames 34 s and 4.6 GB. Longer sequences keep the fragment-level poses.
-FRAME_GRAPH_MAX_FRAMES = 1500
 REPORT = "report.json"
 PAIR_CACHE = "cache/pairs"
 # Part of every stage key: bumped when a stage's results change for the same settings
 # (a stage's key chains into all later stages, so those are redone too).
 PIPELINE_VERSION = "2"
 # fragments 5: keyframe loop closures with a weak direction dropped (4: odometry information
-# down-weighted along weak directions); registration 5: ICP guard rule.
-STAGE_VERSIONS = {"fragments": 5, "registration": 5}
+# down-weighted along weak directions); registration 5: ICP guard rule; frames 2: the sparse
+# solver, converged (Open3D's stopped up to 0.3 mm short of the optimum).
+STAGE_VERSIONS = {"fragments": 5, "registration": 5, "frames": 2}
 
 # The config keys each stage's result depends on (its resume key hashes them).
 STAGE_SETTINGS = {
@@ -245,9 +242,8 @@ def refine(run: _Run) -> dict[str, Any]:
 
 
 def _frame_level(run: _Run) -> bool:
-    """Whether the frames stage runs: RGB-D input, enabled, at most FRAME_GRAPH_MAX_FRAMES."""
-    return (isinstance(run.source, RGBDSequence) and run.config["frame_level_optimization"]
-            and len(run.source) <= FRAME_GRAPH_MAX_FRAMES)
+    """Whether the frames stage runs: RGB-D input, and enabled."""
+    return isinstance(run.source, RGBDSequence) and run.config["frame_level_optimization"]
 
 
 def optimize_frames(run: _Run) -> dict[str, Any]:
