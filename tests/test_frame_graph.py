@@ -167,4 +167,28 @@ def test_odometry_between_fragments_is_a_weak_link_from_last_to_first_frame():
              for e in graph.edges][-2:]
     assert [(s, t) for s, t, _ in links] == [(2, 3), (5, 6)]
     for _, _, weak in links:
-        np.testing.assert_allclose(weak, BOUNDARY_ODOMETRY_SHARE * information)
+        np.testing.assert_allclose(weak, BOUNDARY_ODOMETRY_SHARE
+                                   * pose_graph_information(information, step))
+
+
+def test_every_frame_edge_has_open3d_convention_information():
+    """The fragments' own edges and the links between fragments carry target-side
+    Hessians (RGB-D odometry, ICP); in the frame graph they are converted, like the
+    re-expressed fragment edges, to Open3D's source-side residual."""
+    rng = np.random.default_rng(7)
+    poses = [np.identity(4)] + [_pose(rng, 1.0) for _ in range(2)]
+    factor = rng.normal(size=(6, 6))
+    information = factor @ factor.T + np.identity(6)
+    fragments = [_chain(poses, information), _chain(poses, information)]
+    placements = reg.PoseGraph()
+    for _ in range(2):
+        placements.nodes.append(reg.PoseGraphNode(np.identity(4)))
+    step = _pose(rng, 0.5)
+    graph = frame_pose_graph(fragments, placements, [], [(0, step, information)])
+    for edge in graph.edges[:-1]:
+        expected = pose_graph_information(information, np.asarray(edge.transformation))
+        np.testing.assert_allclose(np.asarray(edge.information), expected, rtol=1e-12)
+        assert not np.allclose(expected, information, rtol=0.1)
+    np.testing.assert_allclose(np.asarray(graph.edges[-1].information),
+                               BOUNDARY_ODOMETRY_SHARE * pose_graph_information(information,
+                                                                                step))

@@ -21,7 +21,7 @@ from pipelines.io_formats import (read_camera_poses_log, read_gt_info, read_gt_l
                                   read_overlap_log)
 from pipelines.synthetic import (Renderer, SynthConfig, build_scene, generate_dataset,
                                  generate_scene, make_trajectory)
-from pipelines.synthetic.fragments import information_matrix
+from pipelines.synthetic.fragments import FragmentFusion, information_matrix
 from pipelines.synthetic.layout import CELL, LAYOUT_KINDS
 from pipelines.synthetic.noise import noisy_depth
 from pipelines.synthetic.trajectory import obstacle_mask
@@ -359,3 +359,15 @@ def test_long_trajectories_revisit_places():
         alike = forward @ forward.T > np.cos(np.radians(30))
         apart = np.abs(np.subtract.outer(np.arange(100), np.arange(100))) >= 30  # >= 10 s
         assert (near & alike & apart).any(), kind
+
+
+def test_fusion_leaves_out_a_frame_without_depth_in_range():
+    """A view with nothing nearer than depth_max (seen in a 2000-frame sequence) is left out
+    of the fragment instead of aborting Open3D's TSDF; the next frame still fuses."""
+    intrinsic = np.array([[100.0, 0, 32], [0, 100.0, 24], [0, 0, 1]])
+    fusion = FragmentFusion(intrinsic, voxel_size=0.05, depth_max=3.0)
+    color = np.full((48, 64, 3), 128, np.uint8)
+    fusion.integrate(np.full((48, 64), 5000, np.uint16), color, np.identity(4))
+    assert fusion.frames == 0
+    fusion.integrate(np.full((48, 64), 1000, np.uint16), color, np.identity(4))
+    assert fusion.frames == 1

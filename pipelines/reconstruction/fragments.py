@@ -13,6 +13,7 @@ a fragment pose graph optimised with line processes, and TSDF fusion of its fram
 """
 from __future__ import annotations
 
+import warnings
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -81,12 +82,19 @@ def make_fragment_pose_graph(sequence: RGBDSequence, frames: range,
 
 def integrate_frames(sequence: RGBDSequence, frames: range, poses: list[np.ndarray],
                      config: Mapping[str, Any], volume: TSDFVolume,
-                     on_frame: Callable[[], None] = lambda: None) -> None:
-    """Fuse `frames` with camera-to-volume `poses` into `volume`."""
+                     on_frame: Callable[[], None] = lambda: None) -> list[int]:
+    """Fuse `frames` with camera-to-volume `poses` into `volume`; return the frames left
+    out for having no depth within depth_max (each named in a warning)."""
+    skipped = []
     for frame, pose in zip(frames, poses):
         color, depth = read_frame(sequence, frame)
-        volume.integrate(color, depth, pose)
+        if not volume.integrate(color, depth, pose):
+            skipped.append(frame)
+            warnings.warn(f"{sequence.depth_files[frame]}: no depth within depth_max "
+                          f"{sequence.depth_max:g} m, so the frame is not fused (its pose "
+                          "still comes from odometry)", stacklevel=2)
         on_frame()
+    return skipped
 
 
 def optimize_fragment_pose_graph(pose_graph: reg.PoseGraph,
@@ -106,8 +114,8 @@ def make_fragment(sequence: RGBDSequence, fragment_id: int, frames: range,
     optimized = optimize_fragment_pose_graph(pose_graph, config)
     write_pose_graph(out / FRAGMENT_POSE_GRAPH_OPTIMIZED.format(fragment_id), optimized)
     volume = TSDFVolume(config, sequence)
-    integrate_frames(sequence, frames, [node.pose for node in optimized.nodes], config, volume,
-                     on_frame)
+    stats["frames_without_depth"] = len(integrate_frames(
+        sequence, frames, [node.pose for node in optimized.nodes], config, volume, on_frame))
     cloud = volume.extract_point_cloud()
     if cloud.is_empty():
         raise ValueError(f"fragment {fragment_id} (frames {frames.start}-{frames.stop - 1}) "

@@ -6,7 +6,8 @@ best where the fragments overlap, and only some frames of each see that overlap.
 frame is a node (initial pose: final fragment pose x frame-in-fragment pose), linked by
 
 - the edges of its fragment's optimised pose graph (RGB-D odometry and the kept keyframe
-  loop closures), as they are;
+  loop closures), their information converted to Open3D's residual convention like the
+  fragment edges' (`pose_graph_information`);
 - every edge of the final fragment-level graph (odometry and loop closures between
   fragments), re-expressed between its two *anchor frames*: in each fragment, the frame
   that sees most of the pair's overlap;
@@ -107,8 +108,8 @@ def frame_pose_graph(fragment_graphs: Sequence[reg.PoseGraph], fragment_graph: r
     poses the fragments' placements); `anchors[k]`: the anchor frames (in the source and
     target fragment) of its edge k; `boundary_odometry`: (fragment node s, transformation,
     information) of the odometry from node s's last frame to node s+1's first frame, added
-    with `BOUNDARY_ODOMETRY_SHARE` of that information. `stiffness` scales the information
-    of the fragments' own edges: the larger, the less the fragments bend (in the limit, the
+    with `BOUNDARY_ODOMETRY_SHARE` of that information. `stiffness` scales the (converted)
+    information of the fragments' own edges: the larger, the less the fragments bend (in the limit, the
     fragment-level problem). All edges certain.
     """
     offsets = np.concatenate([[0], np.cumsum([len(g.nodes) for g in fragment_graphs])])
@@ -118,15 +119,17 @@ def frame_pose_graph(fragment_graphs: Sequence[reg.PoseGraph], fragment_graph: r
             graph.nodes.append(reg.PoseGraphNode(np.asarray(fragment.pose) @ node.pose))
     for offset, inner in zip(offsets, fragment_graphs):
         for edge in inner.edges:
+            information = pose_graph_information(np.asarray(edge.information),
+                                                 np.asarray(edge.transformation))
             graph.edges.append(reg.PoseGraphEdge(offset + edge.source_node_id,
                                                  offset + edge.target_node_id,
-                                                 edge.transformation,
-                                                 stiffness * np.asarray(edge.information),
+                                                 edge.transformation, stiffness * information,
                                                  uncertain=False))
     for s, transformation, information in boundary_odometry:
         graph.edges.append(reg.PoseGraphEdge(
             offsets[s + 1] - 1, offsets[s + 1], transformation,
-            BOUNDARY_ODOMETRY_SHARE * np.asarray(information), uncertain=False))
+            BOUNDARY_ODOMETRY_SHARE * pose_graph_information(information, transformation),
+            uncertain=False))
     for edge, (a, b) in zip(fragment_graph.edges, anchors):
         s, t = edge.source_node_id, edge.target_node_id
         transformation, information = reexpress_edge(

@@ -51,6 +51,9 @@ ICP_ITERATIONS = 30
 CLOUD_CACHE_SIZE = 100
 # RGB-D images kept: consecutive pairs share a frame, and the colour check rereads both.
 IMAGE_CACHE_SIZE = 4
+# A frame whose depth cloud has fewer points cannot be registered (a sensor dropout):
+# odometry to or from it is a failure, not an Open3D abort in the ICP check.
+MIN_DEPTH_POINTS = 10
 
 
 def read_rgbd_image(sequence: RGBDSequence, index: int) -> o3d.geometry.RGBDImage:
@@ -129,7 +132,10 @@ class CheckedOdometry:
         reproducible files. `init_is_prior`: `init` is a motion prior, taken in degenerate
         directions; else (a loop closure started from a drifting chain) a result with a weak
         direction cannot be verified and is a failure. The information is
-        down-weighted along every weak direction."""
+        down-weighted along every weak direction. A frame without depth (fewer than
+        MIN_DEPTH_POINTS points) fails."""
+        if min(len(self._cloud(source).points), len(self._cloud(target).points)) < MIN_DEPTH_POINTS:
+            return False, np.identity(4), np.identity(6)
         success, transformation, information = self.rgbd(source, target, init)
         if success:          # failures stay failures (the caller's rule)
             transformation, information = self._icp_checked(source, target, transformation,

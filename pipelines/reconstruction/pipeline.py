@@ -50,9 +50,9 @@ PAIR_CACHE = "cache/pairs"
 # (a stage's key chains into all later stages, so those are redone too).
 PIPELINE_VERSION = "2"
 # fragments 5: keyframe loop closures with a weak direction dropped (4: odometry information
-# down-weighted along weak directions); registration 5: ICP guard rule; frames 2: the sparse
-# solver, converged (Open3D's stopped up to 0.3 mm short of the optimum).
-STAGE_VERSIONS = {"fragments": 5, "registration": 5, "frames": 2}
+# down-weighted along weak directions); registration 5: ICP guard rule; frames 3: the
+# fragments' own edges in Open3D's residual convention (2: the sparse solver, converged).
+STAGE_VERSIONS = {"fragments": 5, "registration": 5, "frames": 3}
 
 # The config keys each stage's result depends on (its resume key hashes them).
 STAGE_SETTINGS = {
@@ -158,6 +158,8 @@ def make_fragments(run: _Run) -> dict[str, Any]:
             stats.append(done)
     return {"fragments": len(ranges), "frames": len(sequence),
             "odometry_failures": sum(s["odometry_failures"] for s in stats),
+            # fragments made before the count existed had none: the fusion then aborted
+            "frames_without_depth": sum(s.get("frames_without_depth", 0) for s in stats),
             "odometry_replaced_by_icp": sum(s["odometry_replaced_by_icp"] for s in stats),
             "odometry_icp_overruled_by_colour": sum(s["odometry_icp_overruled_by_colour"]
                                                     for s in stats),

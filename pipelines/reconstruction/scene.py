@@ -53,7 +53,7 @@ def integrate_scene(sequence: RGBDSequence, poses: Sequence[np.ndarray],
                     on_frame: Callable[[], None] = lambda: None) -> dict[str, int]:
     """Fuse all frames, write mesh, point cloud, .glb and trajectories; return counts."""
     volume = TSDFVolume(config, sequence)
-    integrate_frames(sequence, range(len(sequence)), poses, config, volume, on_frame)
+    skipped = integrate_frames(sequence, range(len(sequence)), poses, config, volume, on_frame)
     mesh = volume.extract_triangle_mesh()
     if mesh.is_empty():
         raise ValueError("the scene fused to an empty mesh: check depth_scale and depth_max")
@@ -62,7 +62,8 @@ def integrate_scene(sequence: RGBDSequence, poses: Sequence[np.ndarray],
     write_point_cloud(out / SCENE_POINTS, cloud)
     write_glb(out / SCENE_GLB, mesh)
     write_trajectories(out, poses, config["frame_rate"])
-    return {"frames": len(poses), "mesh_vertices": len(mesh.vertices),
+    return {"frames": len(poses), "frames_without_depth": len(skipped),
+            "mesh_vertices": len(mesh.vertices),
             "mesh_triangles": len(mesh.triangles), "points": len(cloud.points)}
 
 

@@ -36,8 +36,14 @@ class TSDFVolume:
         self.frames = 0
 
     def integrate(self, color: o3d.geometry.Image, depth: o3d.geometry.Image,
-                  pose: np.ndarray) -> None:
-        """Fuse one frame; `pose` maps camera coordinates into the volume's coordinates."""
+                  pose: np.ndarray) -> bool:
+        """Fuse one frame; `pose` maps camera coordinates into the volume's coordinates.
+        A frame with no depth in (0, depth_max] is skipped (returns False): Open3D aborts on
+        a frame that touches no voxel block, and real scans hold such frames (sensor
+        dropouts, a view of a far-away window)."""
+        values = np.asarray(depth)
+        if not np.any((values > 0) & (values <= self.depth_max * self.depth_scale)):
+            return False
         depth_t = o3d.t.geometry.Image.from_legacy(depth)
         color_t = o3d.t.geometry.Image.from_legacy(color)
         extrinsic = o3c.Tensor(np.linalg.inv(pose), o3c.float64)
@@ -47,6 +53,7 @@ class TSDFVolume:
         self.grid.integrate(blocks, depth_t, color_t, self.intrinsic, self.intrinsic, extrinsic,
                             self.depth_scale, self.depth_max, self.trunc_multiplier)
         self.frames += 1
+        return True
 
     @property
     def weight_threshold(self) -> float:

@@ -54,6 +54,11 @@ class FragmentFusion:
             block_count=6000, device=o3d.core.Device("CPU:0"))
 
     def integrate(self, depth_mm: np.ndarray, color: np.ndarray, pose: np.ndarray) -> None:
+        """Fuse one frame (camera-to-fragment `pose`). A frame with no depth within
+        depth_max (the camera close to a wall, looking through a doorway) is left out:
+        Open3D aborts on a frame that touches no voxel block."""
+        if not np.any((depth_mm > 0) & (depth_mm <= self.depth_max * DEPTH_SCALE)):
+            return
         depth = o3d.t.geometry.Image(np.ascontiguousarray(depth_mm))
         image = o3d.t.geometry.Image(np.ascontiguousarray(color))
         extrinsic = o3d.core.Tensor(np.linalg.inv(pose))
