@@ -107,7 +107,8 @@ def main() -> None:
         work = Path(work)
         for name, source, with_open3d in cases:
             graph_path = work / "graph.json"
-            graph = read_pose_graph(source) if isinstance(source, Path) else frame_like_graph(source)
+            graph = (read_pose_graph(source) if isinstance(source, Path)
+                     else frame_like_graph(source))
             write_pose_graph(graph_path, graph)
             sparse = measure("sparse", graph_path, work / "sparse.json", args.repeats)
             row = f"| {name} | {len(graph.nodes)} / {len(graph.edges)} | "

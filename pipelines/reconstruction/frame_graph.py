@@ -16,10 +16,11 @@ frame is a node (initial pose: final fragment pose x frame-in-fragment pose), li
   the fragment edges leave open.
 
 All edges are certain (the line processes of stages 1 and 4 have already pruned), so this is
-a plain Levenberg-Marquardt fit, solved sparsely so that scans of thousands of frames fit. With infinitely stiff fragments and no odometry between
-them it is the fragment-level problem (with the fragment edges' information in Open3D's
-residual convention, see `information.py`); with their own information, a fragment bends
-where its odometry is weakest and the fragment edges disagree with it. Held-out sequences
+a plain Levenberg-Marquardt fit, solved sparsely so that scans of thousands of frames fit.
+With infinitely stiff fragments and no odometry between them it is the fragment-level
+problem (with the fragment edges' information in Open3D's residual convention, see
+`information.py`); with their own information, a fragment bends where its odometry is
+weakest and the fragment edges disagree with it. Held-out sequences
 (BENCHMARKS.md, session 18): with the odometry between fragments at its full information,
 room's and the L-shaped room's ATE fell by about 30 % against none, but multi_room's rose by
 65-75 %; without it, the L-shaped room kept most of its error; at a 0.003 share every
@@ -109,8 +110,8 @@ def frame_pose_graph(fragment_graphs: Sequence[reg.PoseGraph], fragment_graph: r
     target fragment) of its edge k; `boundary_odometry`: (fragment node s, transformation,
     information) of the odometry from node s's last frame to node s+1's first frame, added
     with `BOUNDARY_ODOMETRY_SHARE` of that information. `stiffness` scales the (converted)
-    information of the fragments' own edges: the larger, the less the fragments bend (in the limit, the
-    fragment-level problem). All edges certain.
+    information of the fragments' own edges: the larger, the less the fragments bend (in
+    the limit, the fragment-level problem). All edges certain.
     """
     offsets = np.concatenate([[0], np.cumsum([len(g.nodes) for g in fragment_graphs])])
     graph = reg.PoseGraph()

@@ -134,7 +134,8 @@ class CheckedOdometry:
         direction cannot be verified and is a failure. The information is
         down-weighted along every weak direction. A frame without depth (fewer than
         MIN_DEPTH_POINTS points) fails."""
-        if min(len(self._cloud(source).points), len(self._cloud(target).points)) < MIN_DEPTH_POINTS:
+        depth_points = min(len(self._cloud(i).points) for i in (source, target))
+        if depth_points < MIN_DEPTH_POINTS:
             return False, np.identity(4), np.identity(6)
         success, transformation, information = self.rgbd(source, target, init)
         if success:          # failures stay failures (the caller's rule)
