@@ -101,3 +101,20 @@ def test_uncertain_edges_are_refused():
     graph.edges.append(reg.PoseGraphEdge(0, 3, np.identity(4), np.identity(6), uncertain=True))
     with pytest.raises(ValueError, match="certain edges only"):
         optimize_pose_graph_sparse(graph)
+
+
+def test_a_node_without_edges_stays_and_the_rest_is_solved():
+    graph = _random_graph(20, 4, 6)
+    expected = _open3d_converged(graph)
+    lonely = np.identity(4)
+    lonely[:3, 3] = [5.0, 0.0, 0.0]
+    graph.nodes.append(reg.PoseGraphNode(lonely))
+    result = optimize_pose_graph_sparse(graph)
+    np.testing.assert_allclose(np.asarray(result.nodes[-1].pose), lonely)
+    for got, want in zip(result.nodes, expected.nodes):
+        np.testing.assert_allclose(np.asarray(got.pose), np.asarray(want.pose), atol=1e-7)
+
+
+def test_reference_node_must_exist():
+    with pytest.raises(ValueError, match="reference_node 30 is not a node"):
+        optimize_pose_graph_sparse(_random_graph(30, 0, 7), reference_node=30)

@@ -27,6 +27,8 @@ GENERATORS = np.zeros((6, 4, 4))
 for _axis, (_row, _col) in enumerate([(1, 2), (2, 0), (0, 1)]):
     GENERATORS[_axis, _row, _col], GENERATORS[_axis, _col, _row] = -1.0, 1.0
     GENERATORS[3 + _axis, _axis, 3] = 1.0
+# Smallest diagonal entry the damping scales (see the LM step).
+DIAGONAL_FLOOR = 1e-9
 
 
 def linearized(matrices: np.ndarray) -> np.ndarray:
@@ -102,6 +104,9 @@ def optimize_pose_graph_sparse(pose_graph: reg.PoseGraph, reference_node: int = 
     """An optimised copy of `pose_graph` (all edges certain), `reference_node` fixed: sparse
     Levenberg-Marquardt on Open3D's objective, stopped when no node moves by more than
     `step_tolerance` (radians / metres) or after `max_iterations` steps."""
+    if not 0 <= reference_node < len(pose_graph.nodes):
+        raise ValueError(f"reference_node {reference_node} is not a node of the "
+                         f"{len(pose_graph.nodes)}-node pose graph")
     if len(pose_graph.edges) == 0 or len(pose_graph.nodes) < 2:
         return reg.PoseGraph(pose_graph)
     sources, targets, inverse, information = _edge_arrays(pose_graph)
@@ -112,7 +117,9 @@ def optimize_pose_graph_sparse(pose_graph: reg.PoseGraph, reference_node: int = 
     damping, growth = 1e-4, 2.0
     for _ in range(max_iterations):
         reduced = hessian[free][:, free]
-        damped = reduced + damping * scipy.sparse.diags(reduced.diagonal())
+        # The floor keeps nodes without edges (a zero block) solvable: their step is 0.
+        damped = reduced + damping * scipy.sparse.diags(np.maximum(reduced.diagonal(),
+                                                                   DIAGONAL_FLOOR))
         step = np.zeros(len(free))
         step[free] = scipy.sparse.linalg.spsolve(damped.tocsc(), -gradient[free])
         twists = step.reshape(-1, 6)
