@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -35,6 +36,34 @@ pytestmark = pytest.mark.skipif(not FRAMES.is_dir(), reason="../shared/data/rgbd
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("reconstruction")
     return out, reconstruct(FRAMES, out, CONFIG)
+
+
+def test_fragments_in_worker_processes_equal_one_process(run, tmp_path):
+    """`python_multi_threading` (the default) makes fragments in parallel processes; one
+    process gives the same files, byte for byte."""
+    out, report = run
+    assert report["stages"]["fragments"]["workers"] == min(os.cpu_count() or 1, 3)
+    single = reconstruct(FRAMES, tmp_path / "single", {**CONFIG, "python_multi_threading": False})
+    assert single["stages"]["fragments"]["workers"] == 1
+    for path in sorted((out / "fragments").iterdir()):
+        assert path.read_bytes() == (tmp_path / "single" / "fragments" / path.name).read_bytes()
+    assert ((out / "scene" / "trajectory.log").read_bytes()
+            == (tmp_path / "single" / "scene" / "trajectory.log").read_bytes())
+
+
+def test_an_error_in_a_worker_is_the_pipeline_error(tmp_path):
+    """A fragment whose frames all lack depth fails in its worker process (its warnings
+    print there); the error reaches the caller as the same clear ValueError."""
+    frames = tmp_path / "frames"
+    shutil.copytree(FRAMES, frames)
+    for name in ("00002.png", "00003.png"):
+        path = frames / "depth" / name
+        path.chmod(0o644)
+        blank = np.zeros_like(np.asarray(o3d.io.read_image(str(path))))
+        o3d.io.write_image(str(path), o3d.geometry.Image(blank))
+    with pytest.raises(ValueError, match=r"fragment 1 \(frames 2-3\) fused to an empty "
+                       "point cloud"):
+        reconstruct(frames, tmp_path / "out", CONFIG)
 
 
 def test_mesh_is_non_empty_and_coloured(run):

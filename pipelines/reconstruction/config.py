@@ -2,7 +2,7 @@
 
 The keys follow `examples/python/reconstruction_system/default_config.py` of Open3D so that a
 config written for Open3D's system works here; keys this pipeline adds are marked (new).
-Open3D keys that do not apply here (output paths, SLAC, threading) are accepted and ignored;
+Open3D keys that do not apply here (output paths, SLAC) are accepted and ignored;
 any other unknown key is an error (a typo would otherwise be silently ignored).
 """
 from __future__ import annotations
@@ -51,6 +51,8 @@ DEFAULT_CONFIG: dict[str, Any] = {
     "block_count": 2000,              # initial TSDF voxel-block capacity; grows as needed
                                       # (Open3D's 40000 preallocates 3.3 GB on the CPU)
     "preference_loop_closure_odometry": 0.1,
+    "python_multi_threading": True,   # fragments made in parallel worker processes, one per
+                                      # core (Open3D's key; the files are the same either way)
     # Stage 2: fragment registration
     "voxel_size": 0.05,               # registration / ICP voxel, metres
     "global_registration": "geotransformer",
@@ -75,9 +77,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
 
 
 # Open3D reconstruction-system keys with no meaning here: the out-folder layout is fixed and
-# SLAC / multiprocessing are not part of this pipeline.
+# SLAC is not part of this pipeline.
 OPEN3D_UNUSED_KEYS = frozenset({
-    "name", "path_dataset", "depth_map_type", "python_multi_threading", "debug_mode",
+    "name", "path_dataset", "depth_map_type", "debug_mode",
     "max_iterations", "distance_threshold", "fitness_threshold", "regularizer_weight", "method",
     "device", "save_output_as"})
 OPEN3D_UNUSED_PREFIXES = ("template_", "folder_", "subfolder_")
@@ -136,7 +138,7 @@ def validate_config(config: Mapping[str, Any]) -> dict[str, Any]:
                 "ransac_max_iteration", "seed"):
         if isinstance(merged[key], bool) or not isinstance(merged[key], int):
             raise ValueError(f"config key {key!r} must be an integer, got {merged[key]!r}")
-    for key in ("discover_loop_closures", "frame_level_optimization"):
+    for key in ("discover_loop_closures", "frame_level_optimization", "python_multi_threading"):
         if not isinstance(merged[key], bool):
             raise ValueError(f"config key {key!r} must be true or false, got {merged[key]!r}")
     depth_min = merged["depth_min"]

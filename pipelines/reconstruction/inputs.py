@@ -47,6 +47,23 @@ class RGBDSequence:
     def __len__(self) -> int:
         return len(self.color_files)
 
+    def __reduce__(self):
+        """Picklable (Open3D's intrinsic is not), so fragments can be made in worker
+        processes."""
+        k = self.intrinsic
+        return _rebuild_sequence, (self.root, self.color_files, self.depth_files,
+                                   (k.width, k.height, k.intrinsic_matrix.tolist()),
+                                   self.intrinsic_source, self.depth_scale, self.depth_max)
+
+
+def _rebuild_sequence(root: Path, color_files: tuple[Path, ...], depth_files: tuple[Path, ...],
+                      intrinsic: tuple[int, int, list], intrinsic_source: str,
+                      depth_scale: float, depth_max: float) -> RGBDSequence:
+    width, height, matrix = intrinsic
+    camera = o3d.camera.PinholeCameraIntrinsic(width, height, np.asarray(matrix))
+    return RGBDSequence(root, color_files, depth_files, camera, intrinsic_source, depth_scale,
+                        depth_max)
+
 
 @dataclass(frozen=True, eq=False)
 class FragmentSet:

@@ -14,6 +14,7 @@ Each stage resumes from what an interrupted run finished (see `state.py`, `pair_
 from __future__ import annotations
 
 import time
+from concurrent.futures import as_completed
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -37,6 +38,7 @@ from .registration import register_fragments
 from .scene import (SCENE_GLB, SCENE_MESH, SCENE_POINTS, TRAJECTORY_LOG, TRAJECTORY_TUM,
                     compose_frame_poses, integrate_scene, merge_fragments)
 from .state import RunState, check_out_folder, remove_stale_temporaries, stage_key
+from .workers import process_pool, worker_count
 
 GLOBAL_POSE_GRAPH = "scene/global_registration.json"
 GLOBAL_POSE_GRAPH_OPTIMIZED = "scene/global_registration_optimized.json"
@@ -141,22 +143,39 @@ def make_fragments(run: _Run) -> dict[str, Any]:
     """Stage 1: one fragment per `n_frames_per_fragment` frames, each resumable on its own."""
     sequence, config = run.source, run.config
     ranges = fragment_frame_ranges(len(sequence), config["n_frames_per_fragment"])
-    stats = []
+    stats: dict[int, dict[str, Any]] = {}
+    pending = []
     with run.bar("fragments", len(sequence)) as bar:
         for fragment_id, frames in enumerate(ranges):
-            name = f"fragment_{fragment_id:03d}"
             key = stage_key(run.key, config, (), [frames.start, frames.stop])
             outputs = [run.out / FRAGMENT_POINT_CLOUD.format(fragment_id),
                        run.out / FRAGMENT_POSE_GRAPH_OPTIMIZED.format(fragment_id)]
-            done = run.state.done(name, key, outputs)
+            done = run.state.done(f"fragment_{fragment_id:03d}", key, outputs)
             if done is None:
-                done = make_fragment(sequence, fragment_id, frames, config, run.out,
-                                     lambda: bar.update())
-                run.state.mark(name, key, done)
+                pending.append((fragment_id, frames, key))
             else:
+                stats[fragment_id] = done
                 bar.update(len(frames))
-            stats.append(done)
-    return {"fragments": len(ranges), "frames": len(sequence),
+        workers = worker_count(len(pending)) if config["python_multi_threading"] else 1
+
+        def finish(fragment_id: int, key: str, done: dict[str, Any]) -> None:
+            run.state.mark(f"fragment_{fragment_id:03d}", key, done)
+            stats[fragment_id] = done
+        if workers == 1:
+            for fragment_id, frames, key in pending:
+                finish(fragment_id, key, make_fragment(sequence, fragment_id, frames, config,
+                                                       run.out, lambda: bar.update()))
+        else:
+            with process_pool(workers) as pool:
+                futures = {pool.submit(_make_fragment_in_worker, sequence, fragment_id, frames,
+                                       dict(config), run.out): (fragment_id, frames, key)
+                           for fragment_id, frames, key in pending}
+                for future in as_completed(futures):
+                    fragment_id, frames, key = futures[future]
+                    finish(fragment_id, key, future.result())
+                    bar.update(len(frames))
+    stats = [stats[i] for i in range(len(ranges))]
+    return {"fragments": len(ranges), "frames": len(sequence), "workers": workers,
             "odometry_failures": sum(s["odometry_failures"] for s in stats),
             # fragments made before the count existed had none: the fusion then aborted
             "frames_without_depth": sum(s.get("frames_without_depth", 0) for s in stats),
@@ -168,6 +187,12 @@ def make_fragments(run: _Run) -> dict[str, Any]:
             "keyframe_loop_closures": sum(s["keyframe_loop_closures"] for s in stats),
             "keyframe_loop_closures_kept": sum(s["keyframe_loop_closures_kept"] for s in stats),
             "fragment_points": [s["points"] for s in stats]}
+
+
+def _make_fragment_in_worker(*args: Any) -> dict[str, Any]:
+    """`make_fragment` in a worker process, with `reconstruct`'s Open3D verbosity."""
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        return make_fragment(*args)
 
 
 def _odometry_between_fragments(run: _Run) -> Callable[[int], np.ndarray]:

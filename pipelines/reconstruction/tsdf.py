@@ -61,11 +61,17 @@ class TSDFVolume:
         return min(MIN_OBSERVATIONS, max(self.frames, 1)) - 0.5
 
     def extract_point_cloud(self) -> o3d.geometry.PointCloud:
-        """Zero-crossing points with colours and normals, in canonical (sorted) order."""
+        """Zero-crossing points with colours and normals, in canonical (sorted) order (none
+        if no frame was fused: Open3D raises on an empty volume)."""
+        if self.frames == 0:
+            return o3d.geometry.PointCloud()
         return canonical_point_cloud(
             self.grid.extract_point_cloud(self.weight_threshold).to_legacy())
 
     def extract_triangle_mesh(self) -> o3d.geometry.TriangleMesh:
-        """Marching-cubes mesh with vertex colours, in canonical (sorted) order."""
+        """Marching-cubes mesh with vertex colours, in canonical (sorted) order (empty if no
+        frame was fused)."""
+        if self.frames == 0:
+            return o3d.geometry.TriangleMesh()
         return canonical_mesh(
             self.grid.extract_triangle_mesh(self.weight_threshold).to_legacy())
