@@ -8,7 +8,6 @@ import numpy as np
 import open3d as o3d
 import pytest
 from click.testing import CliRunner
-from scipy.spatial.transform import Rotation
 
 from cli import main
 from pipelines.evaluation.pairs import (discover_scenes, evaluate_pairs, fragment_path,
@@ -18,6 +17,7 @@ from pipelines.evaluation.trajectory import evaluate_trajectory_files, rigid_ali
 from pipelines.io_formats import FragmentPairs, write_camera_poses_log, write_gt_info, \
     write_gt_log
 from pipelines.reconstruction.config import load_config
+from pipelines.reconstruction.motions import twist_motion
 from pipelines.reconstruction.trajectory_files import read_tum, write_tum
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
@@ -25,10 +25,7 @@ DEMO_PAIR = SHARED / "data" / "demo_pair"
 
 
 def rigid(rotvec, translation) -> np.ndarray:
-    transform = np.identity(4)
-    transform[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
-    transform[:3, 3] = translation
-    return transform
+    return twist_motion(np.concatenate([rotvec, translation]))
 
 
 def test_rigid_alignment_recovers_a_known_motion():

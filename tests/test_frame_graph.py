@@ -9,15 +9,14 @@ from pipelines.reconstruction.frame_graph import (BOUNDARY_ODOMETRY_SHARE, ancho
                                                   frame_pose_graph,
                                                   optimize_frame_pose_graph, reexpress_edge)
 from pipelines.reconstruction.information import point_to_plane_hessian, pose_graph_information
+from pipelines.reconstruction.motions import twist_motion
 
 reg = o3d.pipelines.registration
 
 
 def _pose(rng, translation_scale: float = 1.0, rotation_scale: float = 0.5) -> np.ndarray:
-    pose = np.identity(4)
-    pose[:3, :3] = Rotation.from_rotvec(rng.normal(0, rotation_scale, 3)).as_matrix()
-    pose[:3, 3] = rng.normal(0, translation_scale, 3)
-    return pose
+    rotation = rng.normal(0, rotation_scale, 3)
+    return twist_motion(np.concatenate([rotation, rng.normal(0, translation_scale, 3)]))
 
 
 def _cloud(points: np.ndarray, normals: np.ndarray | None = None) -> o3d.geometry.PointCloud:

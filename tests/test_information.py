@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from pipelines.reconstruction.information import (edge_information, point_to_plane_hessian,
                                                   pose_graph_information)
+from pipelines.reconstruction.motions import twist_motion
 from pipelines.reconstruction.optimization import optimize_pose_graph
 
 reg = o3d.pipelines.registration
@@ -103,21 +104,14 @@ def test_the_pose_graph_takes_a_slide_from_the_edge_that_sees_it():
     assert abs(plane - 0.1) < 0.005
 
 
-def _pose(rotvec, translation) -> np.ndarray:
-    pose = np.identity(4)
-    pose[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
-    pose[:3, 3] = translation
-    return pose
-
-
 def test_open3d_weighs_pose_graph_information_as_the_hessian_says():
     """Two disagreeing edges between the same nodes, metres apart, with different
     Hessians (of a motion in the target's coordinates: X_t^-1 X_s = exp(e) T). With
     `pose_graph_information` Open3D's optimum is the minimum of sum e^T H e; with the raw
     Hessians (as Open3D's reconstruction system) it is 9 mm off."""
     rng = np.random.default_rng(4)
-    first = _pose([0.3, 0.1, 0.2], [1.0, 0.5, 0.2])
-    second = _pose([0.02, -0.03, 0.01], [0.05, -0.04, 0.03]) @ first
+    first = twist_motion([0.3, 0.1, 0.2, 1.0, 0.5, 0.2])
+    second = twist_motion([0.02, -0.03, 0.01, 0.05, -0.04, 0.03]) @ first
     hessians = []
     for _ in range(2):
         a = rng.normal(size=(6, 6))
@@ -132,7 +126,7 @@ def test_open3d_weighs_pose_graph_information_as_the_hessian_says():
         return np.asarray(optimize_pose_graph(graph, 0.07, 5.0).nodes[1].pose)
 
     def cost(x: np.ndarray) -> float:
-        pose = _pose(x[:3], x[3:])
+        pose = twist_motion(x)
         total = 0.0
         for measured, hessian in zip((first, second), hessians):
             error = pose @ np.linalg.inv(measured)   # exp(e), e in the target's coordinates
@@ -141,7 +135,7 @@ def test_open3d_weighs_pose_graph_information_as_the_hessian_says():
         return total
     start = np.concatenate([Rotation.from_matrix(first[:3, :3]).as_rotvec(), first[:3, 3]])
     best = minimize(cost, start, method="BFGS", options={"gtol": 1e-12}).x
-    expected = _pose(best[:3], best[3:])
+    expected = twist_motion(best)
     converted = open3d_optimum([pose_graph_information(h, t)
                                 for h, t in zip(hessians, (first, second))])
     np.testing.assert_allclose(converted, expected, atol=1e-3)  # Open3D linearises

@@ -4,8 +4,8 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 import pytest
-from scipy.spatial.transform import Rotation
 
+from pipelines.reconstruction.motions import twist_motion
 from pipelines.reconstruction.sparse_optimization import (edge_residuals,
                                                           optimize_pose_graph_sparse)
 from pipelines.synthetic.pose_graphs import noisy_pose_graph, random_motion, random_trajectory
@@ -83,17 +83,10 @@ def test_jacobian_is_the_derivative_of_the_residual():
             moved = []
             for delta in (twist, -twist):
                 shifted = poses.copy()
-                shifted[node] = _exp(delta) @ poses[node]
+                shifted[node] = twist_motion(delta) @ poses[node]
                 moved.append(edge_residuals(shifted, sources, targets, inverse)[0][0])
             numeric[:, k] = (moved[0] - moved[1]) / (2 * step)
         np.testing.assert_allclose(sign * jacobian[0], numeric, atol=1e-6)
-
-
-def _exp(twist: np.ndarray) -> np.ndarray:
-    motion = np.identity(4)
-    motion[:3, :3] = Rotation.from_rotvec(twist[:3]).as_matrix()
-    motion[:3, 3] = twist[3:]
-    return motion
 
 
 def test_uncertain_edges_are_refused():

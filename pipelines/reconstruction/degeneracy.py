@@ -41,6 +41,7 @@ import open3d as o3d
 from scipy.spatial.transform import Rotation
 
 from .information import point_to_plane_hessian
+from .motions import twist_motion
 
 # A view counts as degenerate -- a consecutive-frame result takes the initial motion in its
 # weak directions -- when at least this many directions are weak: a plain wall leaves 2-3. A
@@ -88,7 +89,4 @@ def keep_initial_in_weak_directions(transformation: np.ndarray, initial: np.ndar
     increment = np.concatenate([Rotation.from_matrix(rotation).as_rotvec(),
                                 transformation[:3, 3] - rotation @ initial[:3, 3]])
     increment -= weak @ (weak.T @ increment)
-    result = np.identity(4)
-    result[:3, :3] = Rotation.from_rotvec(increment[:3]).as_matrix()
-    result[:3, 3] = increment[3:]
-    return result @ initial
+    return twist_motion(increment) @ initial

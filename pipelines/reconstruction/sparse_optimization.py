@@ -15,8 +15,8 @@ import numpy as np
 import open3d as o3d
 import scipy.sparse
 import scipy.sparse.linalg
-from scipy.spatial.transform import Rotation
 
+from .motions import twist_motion
 from .numerics import quantize_transform
 
 reg = o3d.pipelines.registration
@@ -77,14 +77,6 @@ def _normal_equations(poses: np.ndarray, sources: np.ndarray, targets: np.ndarra
     return cost, hessian.tocsc(), gradient
 
 
-def _left_motion(twists: np.ndarray) -> np.ndarray:
-    """4x4 motions exp-like of (N, 6) twists: rotation vector, then translation."""
-    motions = np.tile(np.eye(4), (len(twists), 1, 1))
-    motions[:, :3, :3] = Rotation.from_rotvec(twists[:, :3]).as_matrix()
-    motions[:, :3, 3] = twists[:, 3:]
-    return motions
-
-
 def _edge_arrays(pose_graph: reg.PoseGraph) -> tuple[np.ndarray, ...]:
     edges = list(pose_graph.edges)
     if any(edge.uncertain for edge in edges):
@@ -123,7 +115,7 @@ def optimize_pose_graph_sparse(pose_graph: reg.PoseGraph, reference_node: int = 
         step = np.zeros(len(free))
         step[free] = scipy.sparse.linalg.spsolve(damped.tocsc(), -gradient[free])
         twists = step.reshape(-1, 6)
-        candidate = _left_motion(twists) @ poses
+        candidate = twist_motion(twists) @ poses
         new_cost, new_hessian, new_gradient = _normal_equations(candidate, sources, targets,
                                                                 inverse, information)
         predicted = -(step[free] @ gradient[free]) - 0.5 * step[free] @ (reduced @ step[free])

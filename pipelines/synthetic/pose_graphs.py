@@ -5,17 +5,15 @@ from typing import Sequence
 
 import numpy as np
 import open3d as o3d
-from scipy.spatial.transform import Rotation
+
+from ..reconstruction.motions import twist_motion
 
 reg = o3d.pipelines.registration
 
 
 def random_motion(rng: np.random.Generator, scale: float) -> np.ndarray:
     """A 4x4 rigid motion: rotation vector and translation each N(0, scale) per axis."""
-    motion = np.identity(4)
-    motion[:3, :3] = Rotation.from_rotvec(rng.normal(0, scale, 3)).as_matrix()
-    motion[:3, 3] = rng.normal(0, scale, 3)
-    return motion
+    return twist_motion(rng.normal(0, scale, 6))
 
 
 def random_trajectory(rng: np.random.Generator, nodes: int, step: float) -> list[np.ndarray]:
