@@ -13,12 +13,9 @@ import open3d as o3d
 
 from pipelines.io_formats import read_camera_poses_log
 from pipelines.reconstruction.config import validate_config
-from pipelines.reconstruction.fragments import (FRAGMENT_POSE_GRAPH_OPTIMIZED,
-                                                fragment_frame_ranges)
-from pipelines.reconstruction.frame_graph import (build_frame_pose_graph,
-                                                  optimize_frame_pose_graph)
-from pipelines.reconstruction.geometry_files import read_pose_graph
+from pipelines.reconstruction.frame_graph import optimize_frame_pose_graph
 from pipelines.reconstruction.inputs import discover_rgbd_sequence
+from pipelines.reconstruction.pipeline import run_frame_pose_graph
 
 
 def print_run_table(description: str, header: str,
@@ -45,12 +42,9 @@ def frame_level_poses(out: Path, report: dict[str, Any],
     fragment-level graph) and the fragments' `clouds` in node order: the frame poses before
     and after the frame-level optimisation. Runs older than a config key get its default."""
     config = validate_config(report["config"])
-    nodes = report["stages"]["registration"]["fragments_in_graph"]
-    sequence = discover_rgbd_sequence(report["input"], config)
-    ranges = fragment_frame_ranges(len(sequence), config["n_frames_per_fragment"])
-    graph, _ = build_frame_pose_graph(
-        [read_pose_graph(out / FRAGMENT_POSE_GRAPH_OPTIMIZED.format(i)) for i in nodes],
-        fragment_graph, clouds, sequence, [ranges[i] for i in nodes], config)
+    graph, _, _ = run_frame_pose_graph(
+        out, discover_rgbd_sequence(report["input"], config), config,
+        report["stages"]["registration"]["fragments_in_graph"], fragment_graph, clouds)
     optimized = optimize_frame_pose_graph(graph)
     return ([np.asarray(n.pose) for n in graph.nodes],
             [np.asarray(n.pose) for n in optimized.nodes])

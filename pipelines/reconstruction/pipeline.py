@@ -16,7 +16,7 @@ from __future__ import annotations
 import time
 from concurrent.futures import as_completed
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import open3d as o3d
@@ -273,16 +273,27 @@ def _frame_level(run: _Run) -> bool:
     return isinstance(run.source, RGBDSequence) and run.config["frame_level_optimization"]
 
 
+def run_frame_pose_graph(out: Path, sequence: RGBDSequence, config: Mapping[str, Any],
+                         nodes: Sequence[int], final: o3d.pipelines.registration.PoseGraph,
+                         clouds: Sequence[o3d.geometry.PointCloud]) -> tuple[
+                             o3d.pipelines.registration.PoseGraph, list[tuple[int, int]],
+                             list[o3d.pipelines.registration.PoseGraph]]:
+    """Stage 4c's graph for run folder `out`: from the final fragment-level graph `final`,
+    whose nodes are fragments `nodes` (point clouds `clouds`, in node order), and those
+    fragments' stored optimised graphs. Also returns the anchors and the fragment graphs."""
+    inner = [read_pose_graph(out / FRAGMENT_POSE_GRAPH_OPTIMIZED.format(i)) for i in nodes]
+    ranges = fragment_frame_ranges(len(sequence), config["n_frames_per_fragment"])
+    graph, anchors = build_frame_pose_graph(inner, final, clouds, sequence,
+                                            [ranges[i] for i in nodes], config)
+    return graph, anchors, inner
+
+
 def optimize_frames(run: _Run) -> dict[str, Any]:
     """Stage 4c: the frame-level pose graph from the final fragment-level graph, optimised."""
     final = read_pose_graph(run.out / REFINED_POSE_GRAPH_OPTIMIZED)
-    inner = [read_pose_graph(run.out / FRAGMENT_POSE_GRAPH_OPTIMIZED.format(i))
-             for i in run.graph_nodes]
-    ranges = fragment_frame_ranges(len(run.source), run.config["n_frames_per_fragment"])
-    graph, anchors = build_frame_pose_graph(inner, final,
-                                            [run.clouds[i] for i in run.graph_nodes],
-                                            run.source, [ranges[i] for i in run.graph_nodes],
-                                            run.config)
+    graph, anchors, inner = run_frame_pose_graph(
+        run.out, run.source, run.config, run.graph_nodes, final,
+        [run.clouds[i] for i in run.graph_nodes])
     write_pose_graph(run.out / FRAME_POSE_GRAPH, graph)
     optimized = optimize_frame_pose_graph(graph)
     write_pose_graph(run.out / FRAME_POSE_GRAPH_OPTIMIZED, optimized)
