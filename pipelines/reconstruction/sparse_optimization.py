@@ -105,20 +105,22 @@ def optimize_pose_graph_sparse(pose_graph: reg.PoseGraph, reference_node: int = 
     poses = np.array([np.asarray(node.pose) for node in pose_graph.nodes])
     free = np.ones(6 * len(poses), dtype=bool)
     free[6 * reference_node:6 * reference_node + 6] = False
-    cost, hessian, gradient = _normal_equations(poses, sources, targets, inverse, information)
+    def linearised_at(at: np.ndarray) -> tuple[float, scipy.sparse.csc_matrix, np.ndarray]:
+        """Cost, and the normal equations without the reference node's rows and columns."""
+        cost, hessian, gradient = _normal_equations(at, sources, targets, inverse, information)
+        return cost, hessian[free][:, free], gradient[free]
+    cost, hessian, gradient = linearised_at(poses)
     damping, growth = 1e-4, 2.0
     for _ in range(max_iterations):
-        reduced = hessian[free][:, free]
         # The floor keeps nodes without edges (a zero block) solvable: their step is 0.
-        damped = reduced + damping * scipy.sparse.diags(np.maximum(reduced.diagonal(),
+        damped = hessian + damping * scipy.sparse.diags(np.maximum(hessian.diagonal(),
                                                                    DIAGONAL_FLOOR))
         step = np.zeros(len(free))
-        step[free] = scipy.sparse.linalg.spsolve(damped.tocsc(), -gradient[free])
+        step[free] = scipy.sparse.linalg.spsolve(damped.tocsc(), -gradient)
         twists = step.reshape(-1, 6)
         candidate = twist_motion(twists) @ poses
-        new_cost, new_hessian, new_gradient = _normal_equations(candidate, sources, targets,
-                                                                inverse, information)
-        predicted = -(step[free] @ gradient[free]) - 0.5 * step[free] @ (reduced @ step[free])
+        new_cost, new_hessian, new_gradient = linearised_at(candidate)
+        predicted = -(step[free] @ gradient) - 0.5 * step[free] @ (hessian @ step[free])
         if new_cost < cost:
             gain = (cost - new_cost) / max(predicted, np.finfo(float).tiny)
             damping *= max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3)
