@@ -43,10 +43,7 @@ def process_pool(workers: int) -> Iterator[ProcessPoolExecutor]:
                                initializer=_die_with_parent)
     try:
         yield pool
-    except BaseException:
+    finally:        # after an error, tasks not yet started are dropped; else none are left
         pool.shutdown(wait=True, cancel_futures=True)
-        raise
-    finally:
-        pool.shutdown(wait=True)
         if previous is None:
             os.environ.pop("OMP_NUM_THREADS", None)
