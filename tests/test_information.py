@@ -7,6 +7,7 @@ import open3d as o3d
 from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
+from pipelines.reconstruction.fragments import optimize_fragment_pose_graph
 from pipelines.reconstruction.information import (edge_information, point_to_plane_hessian,
                                                   pose_graph_information)
 from pipelines.reconstruction.motions import twist_motion
@@ -104,11 +105,10 @@ def test_the_pose_graph_takes_a_slide_from_the_edge_that_sees_it():
     assert abs(plane - 0.1) < 0.005
 
 
-def test_open3d_weighs_pose_graph_information_as_the_hessian_says():
-    """Two disagreeing edges between the same nodes, metres apart, with different
-    Hessians (of a motion in the target's coordinates: X_t^-1 X_s = exp(e) T). With
-    `pose_graph_information` Open3D's optimum is the minimum of sum e^T H e; with the raw
-    Hessians (as Open3D's reconstruction system) it is 9 mm off."""
+def _disagreeing_edges() -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray]:
+    """Two edges node 1 -> node 0, metres from the origin, that disagree, with different
+    Hessians (of a motion in the target's coordinates: X_t^-1 X_s = exp(e) T); and the pose
+    of node 1 minimising sum e^T H e (node 0 at the identity)."""
     rng = np.random.default_rng(4)
     first = twist_motion([0.3, 0.1, 0.2, 1.0, 0.5, 0.2])
     second = twist_motion([0.02, -0.03, 0.01, 0.05, -0.04, 0.03]) @ first
@@ -116,14 +116,6 @@ def test_open3d_weighs_pose_graph_information_as_the_hessian_says():
     for _ in range(2):
         a = rng.normal(size=(6, 6))
         hessians.append(a @ a.T + 0.1 * np.identity(6))
-
-    def open3d_optimum(informations: list[np.ndarray]) -> np.ndarray:
-        graph = reg.PoseGraph()
-        graph.nodes.append(reg.PoseGraphNode(np.identity(4)))
-        graph.nodes.append(reg.PoseGraphNode(first))
-        for measured, information in zip((first, second), informations):
-            graph.edges.append(reg.PoseGraphEdge(1, 0, measured, information, uncertain=False))
-        return np.asarray(optimize_pose_graph(graph, 0.07, 5.0).nodes[1].pose)
 
     def cost(x: np.ndarray) -> float:
         pose = twist_motion(x)
@@ -135,9 +127,44 @@ def test_open3d_weighs_pose_graph_information_as_the_hessian_says():
         return total
     start = np.concatenate([Rotation.from_matrix(first[:3, :3]).as_rotvec(), first[:3, 3]])
     best = minimize(cost, start, method="BFGS", options={"gtol": 1e-12}).x
-    expected = twist_motion(best)
+    return [first, second], hessians, twist_motion(best)
+
+
+def _two_node_graph(measured: list[np.ndarray], informations: list[np.ndarray]
+                    ) -> reg.PoseGraph:
+    graph = reg.PoseGraph()
+    graph.nodes.append(reg.PoseGraphNode(np.identity(4)))
+    graph.nodes.append(reg.PoseGraphNode(measured[0]))
+    for transformation, information in zip(measured, informations):
+        graph.edges.append(reg.PoseGraphEdge(1, 0, transformation, information, uncertain=False))
+    return graph
+
+
+def test_open3d_weighs_pose_graph_information_as_the_hessian_says():
+    """With `pose_graph_information` Open3D's optimum is the minimum of sum e^T H e; with
+    the raw Hessians (as Open3D's reconstruction system) it is 9 mm off."""
+    measured, hessians, expected = _disagreeing_edges()
+
+    def open3d_optimum(informations: list[np.ndarray]) -> np.ndarray:
+        return np.asarray(optimize_pose_graph(_two_node_graph(measured, informations),
+                                              0.07, 5.0).nodes[1].pose)
     converted = open3d_optimum([pose_graph_information(h, t)
-                                for h, t in zip(hessians, (first, second))])
+                                for h, t in zip(hessians, measured)])
     np.testing.assert_allclose(converted, expected, atol=1e-3)  # Open3D linearises
     raw = open3d_optimum(hessians)
     assert np.abs(raw - expected).max() > 0.01   # 19e-3 (8.6 mm in translation)
+
+
+def test_fragment_optimisation_weighs_stored_hessians_in_open3d_convention():
+    """Stage 1 stores target-side Hessians on its edges (as Open3D's reconstruction system)
+    and optimises with them converted: the optimum is the Hessians' one, and the result's
+    edges keep the stored Hessians."""
+    measured, hessians, expected = _disagreeing_edges()
+    config = {"depth_diff_max": 0.07, "preference_loop_closure_odometry": 0.1,
+              "edge_prune_threshold": 0.25}
+    graph = _two_node_graph(measured, hessians)
+    optimized = optimize_fragment_pose_graph(graph, config)
+    np.testing.assert_allclose(np.asarray(optimized.nodes[1].pose), expected, atol=1e-3)
+    for edge, hessian in zip(optimized.edges, hessians):
+        np.testing.assert_array_equal(np.asarray(edge.information), hessian)
+    np.testing.assert_array_equal(np.asarray(graph.nodes[1].pose), measured[0])  # unchanged

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from pipelines.io_formats import read_camera_poses_log
 from pipelines.reconstruction.config import load_config
-from pipelines.reconstruction.fragments import make_fragment_pose_graph
+from pipelines.reconstruction.fragments import boundary_odometry, make_fragment_pose_graph
 from pipelines.reconstruction.inputs import discover_rgbd_sequence
 from pipelines.reconstruction.odometry import CheckedOdometry, read_rgbd_image, transform_deviation
 from pipelines.reconstruction.photometric import photometric_residual
@@ -230,6 +230,38 @@ def test_consecutive_odometry_starts_from_the_previous_motion(monkeypatch, mode)
         np.testing.assert_array_equal(start, want)
 
 
+@pytest.mark.parametrize("mode", ["constant_velocity", "identity"])
+def test_odometry_between_fragments_is_stage_one_odometry_of_that_pair(mode):
+    """The link from fragment frames 0-3 to the next fragment's first frame 4 (stages 2 and
+    4c) is what stage 1 gives pair 3 -> 4 inside one fragment of frames 0-4: the same start,
+    the same checked result."""
+    config = load_config(None, {"odometry_init": mode})
+    sequence = discover_rgbd_sequence(FRAMES, config)
+    whole, _ = make_fragment_pose_graph(sequence, range(5), config)
+    first, _ = make_fragment_pose_graph(sequence, range(4), config)
+    success, transformation, information = boundary_odometry(
+        CheckedOdometry(sequence, config), first, 3, 4, config)
+    edge = next(e for e in whole.edges if (e.source_node_id, e.target_node_id) == (3, 4))
+    assert success
+    np.testing.assert_array_equal(transformation, np.asarray(edge.transformation))
+    np.testing.assert_array_equal(information, np.asarray(edge.information))
+
+
+def test_a_fragment_reads_each_frame_once(monkeypatch):
+    """Keyframe loop closures pair every keyframe with every other: the image cache holds
+    them all, so a fragment's odometry reads each frame's images once."""
+    import pipelines.reconstruction.odometry as odometry_module
+    config = load_config(None, {"n_frames_per_fragment": 5, "n_keyframes_per_n_frame": 2})
+    sequence = discover_rgbd_sequence(FRAMES, config)
+    reads = []
+    read = odometry_module.read_rgbd_image
+    monkeypatch.setattr(odometry_module, "read_rgbd_image",
+                        lambda sequence, index: reads.append(index) or read(sequence, index))
+    _, stats = make_fragment_pose_graph(sequence, range(5), config)
+    assert stats["keyframe_loop_closures"] + stats["keyframe_loop_closures_weak"] >= 1
+    assert sorted(reads) == [0, 1, 2, 3, 4]
+
+
 def test_unknown_odometry_init_is_a_config_error():
     with pytest.raises(ValueError, match="odometry_init 'zero' is not one of"):
         load_config(None, {"odometry_init": "zero"})
@@ -239,17 +271,38 @@ def test_loop_closure_with_one_weak_direction_is_dropped_and_odometry_kept(tmp_p
                                                                            monkeypatch):
     """Wall and floor leave one weak direction (not degenerate): odometry sliding 6 cm along
     it is kept as it is, with 1 % of its information there; as a keyframe loop closure (no
-    motion prior) the same result is dropped."""
+    motion prior) the pair is dropped, before its odometry runs, since the clouds leave the
+    direction weak at the start already."""
     config = load_config(None, {})
     sequence = discover_rgbd_sequence(_wall_and_floor_sequence(tmp_path), config)
     slid = np.identity(4)
     slid[0, 3] = 0.06
     odometry = CheckedOdometry(sequence, config)
     assert odometry._weak_directions(0, 1, slid).shape[1] == 1
-    monkeypatch.setattr(odometry, "rgbd", lambda s, t, init: (True, slid, np.identity(6)))
+    assert odometry._weak_directions(0, 1, np.identity(4)).shape[1] == 1
+    calls = []
+    monkeypatch.setattr(odometry, "rgbd",
+                        lambda s, t, init: calls.append(s) or (True, slid, np.identity(6)))
     success, transformation, information = odometry(0, 1, np.identity(4))
     assert success and odometry.degenerate == 0
     assert transform_deviation(transformation, slid) < 0.005
     assert information[3, 3] == pytest.approx(0.01, rel=0.05)   # x translation: 1 % kept
+    success, _, _ = odometry(0, 1, np.identity(4), init_is_prior=False)
+    assert not success and odometry.weak_loop_closures == 1
+    assert len(calls) == 1                                      # no odometry for the pair
+
+
+def test_loop_closure_weak_only_at_its_result_is_dropped(tmp_path, monkeypatch):
+    """A start that constrains every direction does not vouch for the result: a loop
+    closure whose result leaves a direction weak is dropped too."""
+    config = load_config(None, {})
+    sequence = discover_rgbd_sequence(_wall_and_floor_sequence(tmp_path), config)
+    slid = np.identity(4)
+    slid[0, 3] = 0.06
+    odometry = CheckedOdometry(sequence, config)
+    weak = odometry._weak_directions(0, 1, slid)
+    monkeypatch.setattr(odometry, "_weak_directions", lambda s, t, transformation: (
+        weak if np.array_equal(transformation, slid) else np.zeros((6, 0))))
+    monkeypatch.setattr(odometry, "rgbd", lambda s, t, init: (True, slid, np.identity(6)))
     success, _, _ = odometry(0, 1, np.identity(4), init_is_prior=False)
     assert not success and odometry.weak_loop_closures == 1

@@ -16,6 +16,7 @@ from pipelines.reconstruction.cli import metres_or_auto
 from pipelines.reconstruction.config import DEFAULT_CONFIG, load_config
 from pipelines.reconstruction.depth_range import auto_depth_max, sample_frame_indices
 from pipelines.reconstruction.inputs import FragmentSet, RGBDSequence, discover_input
+from pipelines.reconstruction.workers import worker_count
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
 FRAMES = SHARED / "data" / "rgbd_frames"
@@ -108,15 +109,20 @@ def test_first_view_beyond_depth_max_warns_and_goes_on(frames):
 @needs_frames
 def test_a_frame_without_depth_is_left_out_with_a_warning(frames, tmp_path):
     """A sensor dropout (one all-zero depth image) in a real scan: the reconstruction goes
-    on. The frame is named in a warning, counted in the report, not fused, and its odometry
-    fails (identity, weak edge) instead of aborting Open3D's ICP or TSDF."""
+    on. The frame is named in one warning (made in a worker process, given in the caller's),
+    counted in the report, not fused, and its odometry fails (identity, weak edge) instead
+    of aborting Open3D's ICP or TSDF."""
     depth_path = frames / "depth" / "00002.png"
     blank = np.zeros_like(np.asarray(o3d.io.read_image(str(depth_path))))
     o3d.io.write_image(str(depth_path), o3d.geometry.Image(blank))
-    with pytest.warns(UserWarning, match=r"00002.png: no depth within depth_max"):
+    with pytest.warns(UserWarning) as caught:
         report = reconstruct(frames, tmp_path / "out", {
             "global_registration": "fpfh-ransac", "n_frames_per_fragment": 2,
             "tsdf_cubic_size": 6.0})
+    named = [str(w.message) for w in caught if "no depth within depth_max" in str(w.message)]
+    assert len(named) == 1 and named[0].startswith("1 frame(s)")
+    assert named[0].endswith("depth/00002.png")
+    assert report["stages"]["fragments"]["workers"] == worker_count(3)   # 3 fragments
     assert report["stages"]["fragments"]["frames_without_depth"] == 1
     assert report["stages"]["fragments"]["odometry_failures"] == 1
     assert report["stages"]["scene"]["frames_without_depth"] == 1

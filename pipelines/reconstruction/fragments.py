@@ -15,12 +15,13 @@ from __future__ import annotations
 
 import warnings
 from pathlib import Path
-from typing import Any, Callable, Mapping
+from typing import Any, Callable, Mapping, Sequence
 
 import numpy as np
 import open3d as o3d
 
 from .geometry_files import read_pose_graph, write_point_cloud, write_pose_graph
+from .information import pose_graph_information
 from .inputs import RGBDSequence, read_frame
 from .odometry import CheckedOdometry
 from .optimization import count_loop_closures, optimize_pose_graph, relative_pose
@@ -80,29 +81,71 @@ def make_fragment_pose_graph(sequence: RGBDSequence, frames: range,
     return pose_graph, stats
 
 
+def boundary_odometry(rgbd_odometry: CheckedOdometry, fragment_graph: reg.PoseGraph,
+                      last: int, first: int, config: Mapping[str, Any]
+                      ) -> tuple[bool, np.ndarray, np.ndarray]:
+    """Checked odometry from a fragment's last frame `last` to the next fragment's first
+    frame `first` (success, last -> first camera, information), started as stage 1 starts a
+    consecutive pair: from the fragment's last motion (`odometry_init` "constant_velocity";
+    the identity where that pair failed) or the identity. Stages 2 and 4c both link
+    consecutive fragments by it, so they get the same answer."""
+    n = len(fragment_graph.nodes)
+    motion = [np.asarray(edge.transformation) for edge in fragment_graph.edges
+              if (edge.source_node_id, edge.target_node_id) == (n - 2, n - 1)]
+    init = (motion[0] if motion and config["odometry_init"] == "constant_velocity"
+            else np.identity(4))
+    return rgbd_odometry(last, first, init)
+
+
 def integrate_frames(sequence: RGBDSequence, frames: range, poses: list[np.ndarray],
                      config: Mapping[str, Any], volume: TSDFVolume,
                      on_frame: Callable[[], None] = lambda: None) -> list[int]:
     """Fuse `frames` with camera-to-volume `poses` into `volume`; return the frames left
-    out for having no depth within depth_max (each named in a warning)."""
+    out for having no depth within depth_max (`warn_frames_without_depth` names them)."""
     skipped = []
     for frame, pose in zip(frames, poses):
         color, depth = read_frame(sequence, frame)
         if not volume.integrate(color, depth, pose):
             skipped.append(frame)
-            warnings.warn(f"{sequence.depth_files[frame]}: no depth within depth_max "
-                          f"{sequence.depth_max:g} m, so the frame is not fused (its pose "
-                          "still comes from odometry)", stacklevel=2)
         on_frame()
     return skipped
 
 
+def warn_frames_without_depth(sequence: RGBDSequence, frames: Sequence[int],
+                              shown: int = 5) -> None:
+    """One warning naming (the first `shown` of) the frames fusion left out."""
+    if not frames:
+        return
+    names = ", ".join(str(sequence.depth_files[frame]) for frame in frames[:shown])
+    more = f" and {len(frames) - shown} more" if len(frames) > shown else ""
+    warnings.warn(f"{len(frames)} frame(s) with no depth within depth_max "
+                  f"{sequence.depth_max:g} m are not fused (their poses still come from "
+                  f"odometry): {names}{more}", stacklevel=2)
+
+
 def optimize_fragment_pose_graph(pose_graph: reg.PoseGraph,
                                  config: Mapping[str, Any]) -> reg.PoseGraph:
-    """A fragment pose graph optimised with stage 1's settings (the input is not changed)."""
-    return optimize_pose_graph(pose_graph, config["depth_diff_max"],
-                               config["preference_loop_closure_odometry"],
-                               config["edge_prune_threshold"])
+    """A fragment pose graph optimised with stage 1's settings (the input is not changed).
+
+    The edges hold target-side Hessians (RGB-D odometry, ICP), as Open3D's reconstruction
+    system stores them; the optimiser weighs each edge by its Hessian in Open3D's residual
+    convention (`pose_graph_information`), as the frame-level graph does: on 30 held-out
+    fragments of 100 frames the fragments' own ATE fell 1.12 -> 1.09, 1.91 -> 1.87 and
+    1.05 -> 1.04 mm (BENCHMARKS.md, session 20). The result keeps the stored Hessians of the
+    edges the line process kept."""
+    converted = reg.PoseGraph(pose_graph)
+    for edge in converted.edges:
+        edge.information = pose_graph_information(np.asarray(edge.information),
+                                                  np.asarray(edge.transformation))
+    optimized = optimize_pose_graph(converted, config["depth_diff_max"],
+                                    config["preference_loop_closure_odometry"],
+                                    config["edge_prune_threshold"])
+    originals = iter(pose_graph.edges)    # pruning keeps the order of the kept edges
+    for edge in optimized.edges:
+        original = next(e for e in originals if (e.source_node_id, e.target_node_id)
+                        == (edge.source_node_id, edge.target_node_id))
+        edge.information = original.information
+    return optimized
 
 
 def make_fragment(sequence: RGBDSequence, fragment_id: int, frames: range,
@@ -114,8 +157,8 @@ def make_fragment(sequence: RGBDSequence, fragment_id: int, frames: range,
     optimized = optimize_fragment_pose_graph(pose_graph, config)
     write_pose_graph(out / FRAGMENT_POSE_GRAPH_OPTIMIZED.format(fragment_id), optimized)
     volume = TSDFVolume(config, sequence)
-    stats["frames_without_depth"] = len(integrate_frames(
-        sequence, frames, [node.pose for node in optimized.nodes], config, volume, on_frame))
+    stats["frames_without_depth"] = integrate_frames(
+        sequence, frames, [node.pose for node in optimized.nodes], config, volume, on_frame)
     cloud = volume.extract_point_cloud()
     if cloud.is_empty():
         raise ValueError(f"fragment {fragment_id} (frames {frames.start}-{frames.stop - 1}) "

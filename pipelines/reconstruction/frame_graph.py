@@ -34,6 +34,7 @@ import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
+from .fragments import boundary_odometry
 from .information import pose_graph_information
 from .inputs import RGBDSequence
 from .odometry import CheckedOdometry
@@ -165,22 +166,16 @@ def odometry_between_fragments(sequence: RGBDSequence, config: Mapping[str, Any]
                                fragment_graphs: Sequence[reg.PoseGraph],
                                frame_ranges: Sequence[range]
                                ) -> list[tuple[int, np.ndarray, np.ndarray]]:
-    """Stage 1's checked RGB-D odometry from each fragment node's last frame to the next
-    node's first frame (where those frames are consecutive), started as stage 1 starts a
-    consecutive pair: from the fragment's last motion (`odometry_init` "constant_velocity")
-    or the identity. Failures are left out."""
+    """`boundary_odometry` from each fragment node's last frame to the next node's first
+    frame (where those frames are consecutive). Failures are left out."""
     rgbd_odometry = CheckedOdometry(sequence, config)
     found = []
     for s in range(len(frame_ranges) - 1):
         last, first = frame_ranges[s][-1], frame_ranges[s + 1][0]
         if first != last + 1:
             continue
-        n = len(fragment_graphs[s].nodes)
-        motion = [np.asarray(e.transformation) for e in fragment_graphs[s].edges
-                  if (e.source_node_id, e.target_node_id) == (n - 2, n - 1)]
-        init = (motion[0] if motion and config["odometry_init"] == "constant_velocity"
-                else np.identity(4))
-        success, transformation, information = rgbd_odometry(last, first, init)
+        success, transformation, information = boundary_odometry(
+            rgbd_odometry, fragment_graphs[s], last, first, config)
         if success:
             found.append((s, transformation, information))
     return found

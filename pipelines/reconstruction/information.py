@@ -14,9 +14,10 @@ measures an edge's residual in the source's coordinates instead (the linearised
 T^-1 X_t^-1 X_s, checked in tests/test_information.py), so the Hessian re-expressed there,
 Ad(T)^T H Ad(T) (`pose_graph_information`), is what its optimiser should weigh. Open3D's
 reconstruction system passes H itself: harmless between nearby frames, not between
-fragments metres apart. The fragment-level stages keep Open3D's convention (the conversion
-there made the held-out L-shaped room 11-18 % worse and multi_room 13-30 % better,
-BENCHMARKS.md, session 18); the frame-level graph (`frame_graph.py`) converts.
+fragments metres apart. Stored pose graphs hold H. The fragment-level stages optimise with
+it as Open3D does (the conversion there made the held-out L-shaped room 11-18 % worse and
+multi_room 13-30 % better, BENCHMARKS.md, session 18); stage 1's fragment optimisation and
+the frame-level graph (`frame_graph.py`) convert.
 """
 from __future__ import annotations
 

@@ -21,7 +21,11 @@ consecutive frames takes the initial motion there. A keyframe loop closure (star
 odometry chain, no motion prior) with any weak direction is dropped: a slid one that the line
 process cannot tell from a true one pulls the whole fragment, and its other directions are
 no better verified (held-out wrong loop closures erred along their second weakest direction
-too, see `degeneracy.py`).
+too, see `degeneracy.py`). Where the two depth clouds, placed by the chain, already leave a
+direction weak, the loop closure is dropped before its odometry runs: of the held-out
+sequences' 5700 keyframe pairs, 1701 of the 1714 dropped ones were weak at their start
+already, and 10 of the 3986 kept ones (without those the fragments' own ATE moved by at
+most 0.02 mm), so 30 % of the keyframe pairs skip odometry (BENCHMARKS.md, session 20).
 """
 from __future__ import annotations
 
@@ -49,7 +53,9 @@ ICP_DISTANCE_VOXELS = 2.5
 ICP_ITERATIONS = 30
 # Depth clouds kept: a whole default fragment (100 frames), so keyframe pairs reuse them too.
 CLOUD_CACHE_SIZE = 100
-# RGB-D images kept: consecutive pairs share a frame, and the colour check rereads both.
+# RGB-D images kept (2.4 MB each at 640 x 480): consecutive pairs share a frame, and the
+# colour check rereads both; a fragment's keyframes too (`image_cache_size`), as each
+# is in a loop-closure pair with every other keyframe.
 IMAGE_CACHE_SIZE = 4
 # A frame whose depth cloud has fewer points cannot be registered (a sensor dropout):
 # odometry to or from it is a failure, not an Open3D abort in the ICP check.
@@ -76,12 +82,18 @@ def depth_cloud(sequence: RGBDSequence, index: int) -> o3d.geometry.PointCloud:
 
 
 def _cached(cache: dict[int, Any], index: int, size: int, make: Callable[[], Any]) -> Any:
-    """cache[index], made on a miss; frames come in order, so the lowest index goes first."""
-    if index not in cache:
-        if len(cache) >= size:
-            cache.pop(min(cache))
-        cache[index] = make()
-    return cache[index]
+    """cache[index], made on a miss; the least recently used entry goes first."""
+    value = cache.pop(index) if index in cache else make()
+    cache[index] = value      # dicts keep insertion order: the last is the most recent
+    if len(cache) > size:
+        cache.pop(next(iter(cache)))
+    return value
+
+
+def image_cache_size(config: Mapping[str, Any]) -> int:
+    """RGB-D images to keep: all of a fragment's keyframes and a consecutive pair."""
+    keyframes = -(-int(config["n_frames_per_fragment"]) // int(config["n_keyframes_per_n_frame"]))
+    return max(IMAGE_CACHE_SIZE, keyframes + 2)
 
 
 def transform_deviation(a: np.ndarray, b: np.ndarray, radius: float = 1.0) -> float:
@@ -97,6 +109,7 @@ class CheckedOdometry:
         self.sequence, self.config = sequence, config
         self._clouds: dict[int, o3d.geometry.PointCloud] = {}
         self._images: dict[int, o3d.geometry.RGBDImage] = {}
+        self._image_cache_size = image_cache_size(config)
         self.replaced = 0    # results where depth ICP replaced the RGB-D odometry
         self.icp_overruled = 0  # disagreements where colour kept the RGB-D odometry
         self.degenerate = 0  # results with motion directions taken from the initial motion
@@ -107,7 +120,7 @@ class CheckedOdometry:
                        lambda: depth_cloud(self.sequence, index))
 
     def _image(self, index: int) -> o3d.geometry.RGBDImage:
-        return _cached(self._images, index, IMAGE_CACHE_SIZE,
+        return _cached(self._images, index, self._image_cache_size,
                        lambda: read_rgbd_image(self.sequence, index))
 
     def rgbd(self, source: int, target: int, init: np.ndarray) -> tuple[bool, np.ndarray, np.ndarray]:
@@ -131,12 +144,16 @@ class CheckedOdometry:
         """Checked odometry (success, source -> target, information), quantised for
         reproducible files. `init_is_prior`: `init` is a motion prior, taken in degenerate
         directions; else (a loop closure started from a drifting chain) a result with a weak
-        direction cannot be verified and is a failure. The information is
-        down-weighted along every weak direction. A frame without depth (fewer than
-        MIN_DEPTH_POINTS points) fails."""
+        direction, at `init` or at the result, cannot be verified and is a failure. The
+        information is down-weighted along every weak direction. A frame without depth
+        (fewer than MIN_DEPTH_POINTS points) fails."""
+        failure = False, np.identity(4), np.identity(6)
         depth_points = min(len(self._cloud(i).points) for i in (source, target))
         if depth_points < MIN_DEPTH_POINTS:
-            return False, np.identity(4), np.identity(6)
+            return failure
+        if not init_is_prior and self._weak_directions(source, target, init).shape[1]:
+            self.weak_loop_closures += 1
+            return failure
         success, transformation, information = self.rgbd(source, target, init)
         if success:          # failures stay failures (the caller's rule)
             transformation, information = self._icp_checked(source, target, transformation,

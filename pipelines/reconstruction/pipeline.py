@@ -26,7 +26,8 @@ from .atomic import write_json_atomic
 from .backends import check_backend
 from .config import read_config_file, unused_open3d_keys, validate_config
 from .fragments import (FRAGMENT_POINT_CLOUD, FRAGMENT_POSE_GRAPH_OPTIMIZED,
-                        fragment_frame_ranges, fragment_poses, make_fragment)
+                        boundary_odometry, fragment_frame_ranges, fragment_poses,
+                        make_fragment, warn_frames_without_depth)
 from .frame_graph import build_frame_pose_graph, optimize_frame_pose_graph
 from .geometry_files import read_pose_graph, write_pose_graph
 from .inputs import FragmentSet, RGBDSequence, discover_input, read_fragment
@@ -51,10 +52,11 @@ PAIR_CACHE = "cache/pairs"
 # Part of every stage key: bumped when a stage's results change for the same settings
 # (a stage's key chains into all later stages, so those are redone too).
 PIPELINE_VERSION = "2"
-# fragments 5: keyframe loop closures with a weak direction dropped (4: odometry information
-# down-weighted along weak directions); registration 5: ICP guard rule; frames 3: the
+# fragments 6: the fragment optimisation weighs edges in Open3D's residual convention (5:
+# keyframe loop closures with a weak direction dropped); registration 6: the odometry edge
+# between fragments starts as stage 1's consecutive pairs (5: ICP guard rule); frames 3: the
 # fragments' own edges in Open3D's residual convention (2: the sparse solver, converged).
-STAGE_VERSIONS = {"fragments": 5, "registration": 5, "frames": 3}
+STAGE_VERSIONS = {"fragments": 6, "registration": 6, "frames": 3}
 
 # The config keys each stage's result depends on (its resume key hashes them).
 STAGE_SETTINGS = {
@@ -175,10 +177,11 @@ def make_fragments(run: _Run) -> dict[str, Any]:
                     finish(fragment_id, key, future.result())
                     bar.update(len(frames))
     stats = [stats[i] for i in range(len(ranges))]
+    without_depth = [frame for s in stats for frame in s["frames_without_depth"]]
+    warn_frames_without_depth(sequence, without_depth)
     return {"fragments": len(ranges), "frames": len(sequence), "workers": workers,
             "odometry_failures": sum(s["odometry_failures"] for s in stats),
-            # fragments made before the count existed had none: the fusion then aborted
-            "frames_without_depth": sum(s.get("frames_without_depth", 0) for s in stats),
+            "frames_without_depth": len(without_depth),
             "odometry_replaced_by_icp": sum(s["odometry_replaced_by_icp"] for s in stats),
             "odometry_icp_overruled_by_colour": sum(s["odometry_icp_overruled_by_colour"]
                                                     for s in stats),
@@ -196,15 +199,18 @@ def _make_fragment_in_worker(*args: Any) -> dict[str, Any]:
 
 
 def _odometry_between_fragments(run: _Run) -> Callable[[int], np.ndarray]:
-    """Initial guess s -> s+1: odometry from fragment s's last frame to s+1's first frame."""
+    """Initial guess s -> s+1: `boundary_odometry` from fragment s's last frame to s+1's
+    first frame."""
     ranges = fragment_frame_ranges(len(run.source), run.config["n_frames_per_fragment"])
     rgbd_odometry = CheckedOdometry(run.source, run.config)
 
     def init(s: int) -> np.ndarray:
-        last_in_fragment = fragment_poses(run.out, s)[-1]
-        success, last_to_next, _ = rgbd_odometry(ranges[s][-1], ranges[s + 1][0], np.identity(4))
+        fragment_graph = read_pose_graph(run.out / FRAGMENT_POSE_GRAPH_OPTIMIZED.format(s))
+        success, last_to_next, _ = boundary_odometry(rgbd_odometry, fragment_graph,
+                                                     ranges[s][-1], ranges[s + 1][0],
+                                                     run.config)
         step = last_to_next if success else np.identity(4)
-        return step @ np.linalg.inv(last_in_fragment)
+        return step @ np.linalg.inv(fragment_graph.nodes[-1].pose)
     return init
 
 

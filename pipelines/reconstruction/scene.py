@@ -51,7 +51,8 @@ def write_trajectories(out: Path, poses: Sequence[np.ndarray], frame_rate: float
 def integrate_scene(sequence: RGBDSequence, poses: Sequence[np.ndarray],
                     config: Mapping[str, Any], out: Path,
                     on_frame: Callable[[], None] = lambda: None) -> dict[str, int]:
-    """Fuse all frames, write mesh, point cloud, .glb and trajectories; return counts."""
+    """Fuse all frames, write mesh, point cloud, .glb and trajectories; return counts
+    (frames without depth are counted; stage 1 named them)."""
     volume = TSDFVolume(config, sequence)
     skipped = integrate_frames(sequence, range(len(sequence)), poses, config, volume, on_frame)
     mesh = volume.extract_triangle_mesh()
