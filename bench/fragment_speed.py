@@ -36,21 +36,18 @@ from pipelines.reconstruction.fragments import (fragment_frame_ranges,  # noqa: 
                                                 integrate_frames, make_fragment,
                                                 fragment_poses)
 from pipelines.reconstruction.inputs import RGBDSequence, discover_rgbd_sequence  # noqa: E402
-from pipelines.reconstruction.odometry import CheckedOdometry, read_rgbd_image  # noqa: E402
+from pipelines.reconstruction.odometry import (CheckedOdometry,  # noqa: E402
+                                               hybrid_rgbd_odometry, read_rgbd_image)
 from pipelines.reconstruction.optimization import optimize_pose_graph  # noqa: E402
 from pipelines.reconstruction.tsdf import TSDFVolume  # noqa: E402
 
 reg = o3d.pipelines.registration
-odometry = o3d.pipelines.odometry
 
 
 def open3d_fragment(sequence: RGBDSequence, frames: range, config: dict) -> tuple[
         list[np.ndarray], int]:
     """Open3D's make_fragments procedure for one fragment: camera-to-fragment poses and the
     number of odometry calls."""
-    option = odometry.OdometryOption(depth_diff_max=config["depth_diff_max"],
-                                     depth_min=config["depth_min"],
-                                     depth_max=sequence.depth_max)
     graph = reg.PoseGraph()
     graph.nodes.append(reg.PoseGraphNode(np.identity(4)))
     world_to_camera = np.identity(4)
@@ -62,10 +59,8 @@ def open3d_fragment(sequence: RGBDSequence, frames: range, config: dict) -> tupl
             if t != s + 1 and not (s % step == 0 and t % step == 0):
                 continue
             calls += 1
-            success, transformation, information = odometry.compute_rgbd_odometry(
-                images[s], images[t], sequence.intrinsic, np.identity(4),
-                odometry.RGBDOdometryJacobianFromHybridTerm(), option)
-            transformation, information = np.asarray(transformation), np.asarray(information)
+            success, transformation, information = hybrid_rgbd_odometry(
+                images[s], images[t], sequence, np.identity(4), config)
             local_s, local_t = s - frames.start, t - frames.start
             if t == s + 1:
                 world_to_camera = transformation @ world_to_camera

@@ -8,6 +8,7 @@ import open3d as o3d
 import pytest
 from scipy.spatial.transform import Rotation
 
+import pipelines.reconstruction.odometry as odometry_module
 from pipelines.io_formats import read_camera_poses_log
 from pipelines.reconstruction.config import load_config
 from pipelines.reconstruction.fragments import boundary_odometry, make_fragment_pose_graph
@@ -250,7 +251,6 @@ def test_odometry_between_fragments_is_stage_one_odometry_of_that_pair(mode):
 def test_a_fragment_reads_each_frame_once(monkeypatch):
     """Keyframe loop closures pair every keyframe with every other: the image cache holds
     them all, so a fragment's odometry reads each frame's images once."""
-    import pipelines.reconstruction.odometry as odometry_module
     config = load_config(None, {"n_frames_per_fragment": 5, "n_keyframes_per_n_frame": 2})
     sequence = discover_rgbd_sequence(FRAMES, config)
     reads = []

@@ -102,6 +102,26 @@ def transform_deviation(a: np.ndarray, b: np.ndarray, radius: float = 1.0) -> fl
     return translation_error(a, b) + np.radians(rotation_error_degrees(a, b)) * radius
 
 
+def hybrid_rgbd_odometry(source: o3d.geometry.RGBDImage, target: o3d.geometry.RGBDImage,
+                         sequence: RGBDSequence, init: np.ndarray, config: Mapping[str, Any]
+                         ) -> tuple[bool, np.ndarray, np.ndarray]:
+    """Open3D's hybrid RGB-D odometry of two frames of `sequence` (`read_rgbd_image`):
+    (success, source -> target, information). A non-finite result is a failure (identity,
+    identity information): Open3D 0.20 reports success with an all-NaN transformation on
+    some pairs (held-out l_shape frames 320 -> 390, depth_max 3.44 m, started from the
+    odometry chain)."""
+    option = odometry.OdometryOption(depth_diff_max=config["depth_diff_max"],
+                                     depth_min=config["depth_min"],
+                                     depth_max=sequence.depth_max)
+    success, transformation, information = odometry.compute_rgbd_odometry(
+        source, target, sequence.intrinsic, init,
+        odometry.RGBDOdometryJacobianFromHybridTerm(), option)
+    transformation, information = np.asarray(transformation), np.asarray(information)
+    if not (np.isfinite(transformation).all() and np.isfinite(information).all()):
+        return False, np.identity(4), np.identity(6)
+    return bool(success), transformation, information
+
+
 class CheckedOdometry:
     """Odometry between frames of one sequence, with depth clouds kept for reuse."""
 
@@ -124,20 +144,9 @@ class CheckedOdometry:
                        lambda: read_rgbd_image(self.sequence, index))
 
     def rgbd(self, source: int, target: int, init: np.ndarray) -> tuple[bool, np.ndarray, np.ndarray]:
-        """Hybrid RGB-D odometry: (success, source -> target, information). A non-finite
-        result is a failure (identity, identity information): Open3D 0.20 reports success
-        with an all-NaN transformation on some pairs (held-out l_shape frames 320 -> 390,
-        depth_max 3.44 m, started from the odometry chain)."""
-        option = odometry.OdometryOption(depth_diff_max=self.config["depth_diff_max"],
-                                         depth_min=self.config["depth_min"],
-                                         depth_max=self.sequence.depth_max)
-        success, transformation, information = odometry.compute_rgbd_odometry(
-            self._image(source), self._image(target), self.sequence.intrinsic, init,
-            odometry.RGBDOdometryJacobianFromHybridTerm(), option)
-        transformation, information = np.asarray(transformation), np.asarray(information)
-        if not (np.isfinite(transformation).all() and np.isfinite(information).all()):
-            return False, np.identity(4), np.identity(6)
-        return bool(success), transformation, information
+        """`hybrid_rgbd_odometry` of frames `source` -> `target` (cached images)."""
+        return hybrid_rgbd_odometry(self._image(source), self._image(target), self.sequence,
+                                    init, self.config)
 
     def __call__(self, source: int, target: int, init: np.ndarray, init_is_prior: bool = True
                  ) -> tuple[bool, np.ndarray, np.ndarray]:
