@@ -107,6 +107,21 @@ def test_transformation_rmse_by_hand():
     assert rotation_error_degrees(turned, ground_truth) == pytest.approx(np.degrees(0.2))
 
 
+def test_rotation_error_is_exact_near_zero():
+    """A float32-rounded rotation against itself is 0 degrees (the arccos of the cosine gave
+    0.014 for this one), a 1e-5 rad turn 1e-5 rad, and a half turn 180 degrees."""
+    from scipy.spatial.transform import Rotation
+    pose = np.identity(4)
+    pose[:3, :3] = Rotation.random(random_state=0).as_matrix().astype(np.float32)
+    assert rotation_error_degrees(pose, pose) < 1e-4
+    turned = pose.astype(np.float64)
+    turned[:3, :3] = turned[:3, :3] @ Rotation.from_rotvec([0.0, 1e-5, 0.0]).as_matrix()
+    assert rotation_error_degrees(turned, pose) == pytest.approx(np.degrees(1e-5), rel=1e-3)
+    flipped = np.identity(4)
+    flipped[:3, :3] = Rotation.from_rotvec([np.pi, 0.0, 0.0]).as_matrix()
+    assert rotation_error_degrees(flipped, np.identity(4)) == pytest.approx(180.0)
+
+
 @pytest.fixture(scope="module")
 def toy_dataset(tmp_path_factory):
     """Scene of 5 fragments: 0, 1, 2, 4 rigid copies of a real 3DMatch fragment, 3 noise.

@@ -10,8 +10,9 @@ from o3d_geotr.matching.optimal_transport import LearnableLogOptimalTransport, l
 from o3d_geotr.nn import attention, embedding, kpconv
 from o3d_geotr.nn.embedding import GeometricStructureEmbedding, pairwise_sq_distances
 from o3d_geotr.nn.transformer import GeometricTransformer
-from o3d_geotr.registration.lgr import local_hypotheses
+from o3d_geotr.registration.lgr import direct_inlier_counts, inlier_counts, local_hypotheses
 from o3d_geotr.registration.procrustes import weighted_procrustes
+from scipy.spatial.transform import Rotation
 
 TOL = 1e-5
 
@@ -133,6 +134,64 @@ def test_scaling_sinkhorn_gradient_equals_log_domain(group_bytes, monkeypatch):
     assert torch.isfinite(fast_scores).all() and torch.isfinite(fast_alpha)
     assert float((fast_scores - slow_scores).abs().max()) < 1e-4 * float(slow_scores.abs().max())
     assert float((fast_alpha - slow_alpha).abs()) < 1e-4 * float(slow_alpha.abs())
+
+
+def sparse_patches(seed: int, batch: int = 40, size: int = 64, share: float = 0.2):
+    """Transport inputs shaped like inference's: wide patches, few valid entries, scattered."""
+    gen = torch.Generator().manual_seed(seed)
+    scores = torch.randn(batch, size, size, generator=gen) * 3.0
+    row_masks = torch.rand(batch, size, generator=gen) < share
+    col_masks = torch.rand(batch, size, generator=gen) < share
+    row_masks[:, 3] = col_masks[:, 5] = True
+    row_masks[0] = True                       # one patch full: no trimming on its rows
+    return scores, row_masks, col_masks
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_compacted_transport_equals_padded(fast):
+    """The transport on valid entries only, scattered back: the padded iteration's valid
+    entries within 1e-6 of their magnitude, and the same masked pattern."""
+    scores, rows, cols = sparse_patches(20)
+    with torch.no_grad():
+        compact = LearnableLogOptimalTransport(100, fast=fast, compact=True)(scores, rows, cols)
+        padded = LearnableLogOptimalTransport(100, fast=fast, compact=False)(scores, rows, cols)
+    valid = padded > -1e11
+    assert compact.shape == padded.shape
+    assert torch.equal(compact > -1e11, valid)
+    assert float((compact[valid] - padded[valid]).abs().max()) <= 1e-6 * float(padded[valid].abs().max())
+
+
+def test_compacted_transport_gradient_equals_padded():
+    """Training goes through the compaction's gathers and scatter: the same gradients."""
+    scores, rows, cols = sparse_patches(21, batch=12, size=24, share=0.4)
+    weights = torch.randn(12, 25, 25, generator=torch.Generator().manual_seed(22))
+    grads = []
+    for compact in (True, False):
+        ot = LearnableLogOptimalTransport(100, compact=compact)
+        leaf = scores.clone().requires_grad_(True)
+        (ot(leaf, rows, cols).clamp(min=-1e3) * weights).sum().backward()
+        grads.append((leaf.grad, ot.alpha.grad))
+    (fast_scores, fast_alpha), (slow_scores, slow_alpha) = grads
+    assert float((fast_scores - slow_scores).abs().max()) < 1e-5 * float(slow_scores.abs().max())
+    assert float((fast_alpha - slow_alpha).abs()) < 1e-5 * float(slow_alpha.abs())
+
+
+def test_inlier_counts_by_one_product_equal_the_residuals():
+    """Expanded squared residuals (float64) count exactly what the (H, C, 3) residuals count
+    in float64, float32 hypotheses (not quite orthonormal) and an off-origin scene included;
+    the reference's float32 residuals differ only on boundary cases, by 1."""
+    gen = torch.Generator().manual_seed(23)
+    ref = torch.randn(3000, 3, generator=gen) * 1.5 + torch.tensor([4.0, -2.0, 1.5])
+    transforms = torch.eye(4).repeat(300, 1, 1)
+    transforms[:, :3, :3] = torch.from_numpy(Rotation.random(300, random_state=23).as_matrix()).float()
+    transforms[:, :3, 3] = torch.randn(300, 3, generator=gen)
+    transforms[1:120] = transforms[0]             # hypotheses near the right one
+    transforms[1:120, :3, 3] += 0.05 * torch.randn(119, 3, generator=gen)
+    src = (ref - transforms[0, :3, 3]) @ transforms[0, :3, :3] + 0.1 * torch.randn(3000, 3, generator=gen)
+    counts = inlier_counts(ref, src, transforms, 0.2)
+    assert int(counts.min()) == 0 and int(counts.max()) > 1000
+    assert torch.equal(counts, direct_inlier_counts(ref.double(), src.double(), transforms.double(), 0.2))
+    assert int((counts - direct_inlier_counts(ref, src, transforms, 0.2)).abs().max()) <= 1
 
 
 def test_sinkhorn_iterations_backward_equals_autograd_of_the_loop():

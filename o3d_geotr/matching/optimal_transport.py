@@ -6,6 +6,13 @@ in float64: two batched vector-matrix products per iteration instead of two log-
 the whole tensor, in inference and in training (it is differentiable, and every masked entry is
 kept out of divisions and logs, so no NaN reaches the gradient). It falls back to the log
 domain where K underflows. Tests check both values and gradients agree.
+
+Patches are padded to `num_points_in_patch` rows and columns, but few are valid (held-out
+synthetic fragments at 5 cm: 11 of 64 on average, 30 at most), and a masked row or column
+adds nothing. So the transport runs on the patches compacted to their valid entries
+(`valid_first`, trimmed to the most any patch has) and is scattered back into the padded
+layout (masked entries: -1e12 less the normaliser, as the scaling iteration leaves them): 4x
+fewer kernel entries on those pairs, the same valid entries up to float rounding (a test).
 """
 from __future__ import annotations
 
@@ -119,18 +126,53 @@ def scaling_sinkhorn(scores: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.T
     return out
 
 
-class LearnableLogOptimalTransport(nn.Module):
-    """Entropic OT between two patches, with a dustbin row/column scored by `alpha`."""
+def valid_first(masks: torch.Tensor) -> torch.Tensor:
+    """(B, k) column order that puts each row's valid entries first, in their order, k the
+    most valid entries of any row (at least 1)."""
+    order = torch.argsort((~masks).to(torch.int8), dim=1, stable=True)
+    return order[:, :max(1, int(masks.sum(1).max()))]
 
-    def __init__(self, num_iterations: int, fast: bool = True):
+
+def _with_dustbin(order: torch.Tensor, dustbin: int) -> torch.Tensor:
+    return torch.cat([order, order.new_full((len(order), 1), dustbin)], dim=1)
+
+
+class LearnableLogOptimalTransport(nn.Module):
+    """Entropic OT between two patches, with a dustbin row/column scored by `alpha`.
+    `compact`: iterate on the patches' valid entries only (module docstring)."""
+
+    def __init__(self, num_iterations: int, fast: bool = True, compact: bool = True):
         super().__init__()
         self.num_iterations = num_iterations
         self.fast = fast
+        self.compact = compact
         self.alpha = nn.Parameter(torch.tensor(1.0))
 
     def forward(self, scores: torch.Tensor, row_masks: torch.Tensor, col_masks: torch.Tensor
                 ) -> torch.Tensor:
         """scores (B, R, C), masks (B, R)/(B, C) of valid entries -> (B, R+1, C+1) log-assignment."""
+        if not self.compact:
+            return self._padded(scores, row_masks, col_masks)
+        batch, num_row, num_col = scores.shape
+        rows, cols = valid_first(row_masks), valid_first(col_masks)
+        small = self._padded(torch.gather(torch.gather(scores, 1, rows.unsqueeze(2).expand(
+            -1, -1, num_col)), 2, cols.unsqueeze(1).expand(-1, rows.shape[1], -1)),
+            torch.gather(row_masks, 1, rows), torch.gather(col_masks, 1, cols))
+        masked = torch.full((batch,), -INF, dtype=scores.dtype, device=scores.device) \
+            - self._normaliser(row_masks, col_masks)
+        out = masked.view(-1, 1).expand(batch, (num_row + 1) * (num_col + 1)).to(small.dtype)
+        rows, cols = _with_dustbin(rows, num_row), _with_dustbin(cols, num_col)
+        flat = (rows.unsqueeze(2) * (num_col + 1) + cols.unsqueeze(1)).reshape(batch, -1)
+        return out.scatter(1, flat, small.reshape(batch, -1)).view(batch, num_row + 1, num_col + 1)
+
+    @staticmethod
+    def _normaliser(row_masks: torch.Tensor, col_masks: torch.Tensor) -> torch.Tensor:
+        """-log(valid rows + valid columns) per patch."""
+        return -torch.log(row_masks.float().sum(1) + col_masks.float().sum(1))
+
+    def _padded(self, scores: torch.Tensor, row_masks: torch.Tensor, col_masks: torch.Tensor
+                ) -> torch.Tensor:
+        """`forward` on the patches as given, masked entries included."""
         batch, num_row, num_col = scores.shape
         pad_rows = torch.zeros(batch, num_row + 1, dtype=torch.bool, device=scores.device)
         pad_rows[:, :num_row] = ~row_masks
@@ -142,7 +184,7 @@ class LearnableLogOptimalTransport(nn.Module):
         padded = padded.masked_fill(masked, -INF)
 
         valid_rows, valid_cols = row_masks.float().sum(1), col_masks.float().sum(1)
-        norm = -torch.log(valid_rows + valid_cols)
+        norm = self._normaliser(row_masks, col_masks)
         log_mu = norm.unsqueeze(1).repeat(1, num_row + 1)
         log_mu[:, num_row] = torch.log(valid_cols) + norm
         log_mu[pad_rows] = -INF
