@@ -13,7 +13,6 @@ import open3d as o3d
 
 from pipelines.io_formats import read_camera_poses_log
 from pipelines.reconstruction.config import validate_config
-from pipelines.reconstruction.frame_graph import optimize_frame_pose_graph
 from pipelines.reconstruction.inputs import discover_rgbd_sequence
 from pipelines.reconstruction.pipeline import run_frame_pose_graph
 
@@ -42,9 +41,8 @@ def frame_level_poses(out: Path, report: dict[str, Any],
     fragment-level graph) and the fragments' `clouds` in node order: the frame poses before
     and after the frame-level optimisation. Runs older than a config key get its default."""
     config = validate_config(report["config"])
-    graph, _, _ = run_frame_pose_graph(
+    solution, _ = run_frame_pose_graph(
         out, discover_rgbd_sequence(report["input"], config), config,
         report["stages"]["registration"]["fragments_in_graph"], fragment_graph, clouds)
-    optimized = optimize_frame_pose_graph(graph)
-    return ([np.asarray(n.pose) for n in graph.nodes],
-            [np.asarray(n.pose) for n in optimized.nodes])
+    return ([np.asarray(n.pose) for n in solution.graph.nodes],
+            [np.asarray(n.pose) for n in solution.optimized.nodes])

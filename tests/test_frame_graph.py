@@ -1,17 +1,27 @@
 """Frame-level pose graph: edges re-expressed between anchor frames, fragments that bend."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import open3d as o3d
+import pytest
 from scipy.spatial.transform import Rotation
 
-from pipelines.reconstruction.frame_graph import (BOUNDARY_ODOMETRY_SHARE, anchor_frame,
+from pipelines.io_formats import read_camera_poses_log
+from pipelines.reconstruction.config import load_config
+from pipelines.reconstruction.frame_graph import (BOUNDARY_ODOMETRY_SHARE, FRAME_PAIR_SPACING,
+                                                  FRAME_PAIRS_PER_EDGE, FramePair, FramePairICP,
+                                                  anchor_frame, frame_pair_candidates,
                                                   frame_pose_graph,
                                                   optimize_frame_pose_graph, reexpress_edge)
+from pipelines.reconstruction.inputs import discover_rgbd_sequence
+from pipelines.reconstruction.odometry import transform_deviation
 from pipelines.reconstruction.information import point_to_plane_hessian, pose_graph_information
 from pipelines.reconstruction.motions import twist_motion
 
 reg = o3d.pipelines.registration
+FRAMES = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "rgbd_frames"
 
 
 def _pose(rng, translation_scale: float = 1.0, rotation_scale: float = 0.5) -> np.ndarray:
@@ -140,12 +150,19 @@ def test_a_fragment_bends_where_its_odometry_erred():
     assert max(errors[:15]) < 0.02 and errors[19] < 0.01
 
 
-def test_anchor_is_the_camera_that_sees_most_of_the_overlap():
+def _three_points_ahead():
+    """PrimeSense intrinsics, three points 1.5-2 m ahead of the identity camera, and a
+    camera looking the other way."""
     intrinsic = o3d.camera.PinholeCameraIntrinsic(
         o3d.camera.PinholeCameraIntrinsicParameters.PrimeSenseDefault)
     ahead = np.array([[0.0, 0.0, 2.0], [0.1, 0.0, 2.0], [0.0, 0.1, 1.5]])
     looking_back = np.identity(4)
     looking_back[:3, :3] = Rotation.from_euler("y", 180, degrees=True).as_matrix()
+    return intrinsic, ahead, looking_back
+
+
+def test_anchor_is_the_camera_that_sees_most_of_the_overlap():
+    intrinsic, ahead, looking_back = _three_points_ahead()
     too_close = np.identity(4)
     too_close[2, 3] = 1.9                   # points 0.1 m ahead: below depth_min
     cameras = [looking_back, too_close, np.identity(4), looking_back]
@@ -191,3 +208,59 @@ def test_every_frame_edge_has_open3d_convention_information():
     np.testing.assert_allclose(np.asarray(graph.edges[-1].information),
                                BOUNDARY_ODOMETRY_SHARE * pose_graph_information(information,
                                                                                 step))
+
+
+def test_frame_pairs_replace_the_anchor_edge_of_the_fragment_edge_they_check():
+    """Fragment edge 0 is checked by a frame pair: its anchor edge goes, the pair's edge
+    (Open3D-convention information) comes; fragment edge 1 keeps its anchor edge."""
+    rng = np.random.default_rng(3)
+    poses = [np.identity(4), _pose(rng, 0.2), _pose(rng, 0.2)]
+    fragments = [_chain(poses, np.identity(6) * 1e3), _chain(poses, np.identity(6) * 1e3)]
+    placements = reg.PoseGraph()
+    for _ in range(2):
+        placements.nodes.append(reg.PoseGraphNode(np.identity(4)))
+    for _ in range(2):
+        placements.edges.append(reg.PoseGraphEdge(0, 1, _pose(rng, 0.5), np.identity(6) * 10,
+                                                  uncertain=False))
+    factor = rng.normal(size=(6, 6))
+    pair = FramePair(0, 1, 5, _pose(rng, 0.3), factor @ factor.T)
+    graph = frame_pose_graph(fragments, placements, [(2, 0), (1, 1)], frame_pairs=[pair])
+    between = [e for e in graph.edges if e.source_node_id < 3 <= e.target_node_id]
+    assert [(e.source_node_id, e.target_node_id) for e in between] == [(1, 5), (1, 4)]
+    np.testing.assert_allclose(np.asarray(between[0].information),
+                               pose_graph_information(pair.hessian, pair.transformation))
+    assert len(graph.edges) == 4 + 2
+
+
+def test_frame_pairs_are_the_frames_that_see_the_overlap_spaced_apart():
+    intrinsic, ahead, looking_back = _three_points_ahead()
+    seeing = range(5, 26)
+    source = [np.identity(4) if i in seeing else looking_back for i in range(30)]
+    target = [looking_back, np.identity(4), looking_back]
+    pairs = frame_pair_candidates(ahead, np.identity(4), source, target, intrinsic, 0.3, 3.0)
+    assert pairs == [(5, 1), (5 + FRAME_PAIR_SPACING, 1), (5 + 2 * FRAME_PAIR_SPACING, 1)]
+    many = frame_pair_candidates(ahead, np.identity(4), [np.identity(4)] * 100, target,
+                                 intrinsic, 0.3, 3.0)
+    assert [a for a, _ in many] == [FRAME_PAIR_SPACING * i for i in range(FRAME_PAIRS_PER_EDGE)]
+
+
+@pytest.mark.skipif(not FRAMES.is_dir(), reason="../shared/data/rgbd_frames absent")
+def test_frame_pair_icp_keeps_small_corrections_only():
+    """Real frames 0 and 2 from their logged relative pose 3 mm off: ICP returns to it
+    (within 3 mm at 1 m) and the pair is kept; from 4 cm off it returns too, but moved more
+    than the rule allows; from 1.5 m off the frames do not overlap."""
+    config = load_config(None, {})
+    register = FramePairICP(discover_rgbd_sequence(FRAMES, config),
+                            config["odometry_degenerate_eigenvalue"])
+    poses = read_camera_poses_log(FRAMES / "odometry.log")
+    logged = np.linalg.inv(poses[2]) @ poses[0]
+    verdicts = []
+    for offset in (0.003, 0.04, 1.5):
+        init = logged.copy()
+        init[:3, 3] += [offset, 0.0, 0.0]
+        verdict, transformation, hessian = register(0, 2, init)
+        verdicts.append(verdict)
+        if offset < 1.0:
+            assert transform_deviation(transformation, logged) < 0.003
+    assert verdicts == ["kept", "moved", "overlap"]
+    assert np.linalg.eigvalsh(register(0, 2, logged)[2]).min() > 0

@@ -9,8 +9,8 @@ Stages (each a function here): `make_fragment` (RGB-D odometry, fragment pose gr
 `register_fragments` (odometry edges + back-end loop closures, weak-edge rule),
 `optimize_pose_graph` (LM + line processes), `discover_loop_closures` (pairs the optimised
 poses overlap), `refine_pose_graph` (multi-scale ICP), second optimisation,
-`build_frame_pose_graph` + `optimize_frame_pose_graph` (RGB-D input: all frames, fragments
-that bend), `integrate_scene` / `merge_fragments`.
+`solve_frame_pose_graph` (RGB-D input: all frames, fragments that bend, fragment edges
+checked by frame pairs), `integrate_scene` / `merge_fragments`.
 
 Out folder:
     fragments/fragment_NNN.{json,ply}, fragment_optimized_NNN.json   (RGB-D input only)
@@ -28,7 +28,7 @@ Config keys and defaults: `DEFAULT_CONFIG` in `config.py`.
 """
 from .config import DEFAULT_CONFIG, load_config
 from .fragments import make_fragment, make_fragment_pose_graph
-from .frame_graph import build_frame_pose_graph, optimize_frame_pose_graph
+from .frame_graph import optimize_frame_pose_graph, solve_frame_pose_graph
 from .inputs import discover_input
 from .optimization import optimize_pose_graph
 from .pipeline import reconstruct
@@ -38,5 +38,5 @@ from .scene import integrate_scene, merge_fragments
 
 __all__ = ["DEFAULT_CONFIG", "load_config", "discover_input", "make_fragment",
            "make_fragment_pose_graph", "register_fragments", "optimize_pose_graph",
-           "discover_loop_closures", "refine_pose_graph", "build_frame_pose_graph",
+           "discover_loop_closures", "refine_pose_graph", "solve_frame_pose_graph",
            "optimize_frame_pose_graph", "integrate_scene", "merge_fragments", "reconstruct"]

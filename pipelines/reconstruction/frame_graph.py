@@ -25,19 +25,33 @@ weakest and the fragment edges disagree with it. Held-out sequences
 room's and the L-shaped room's ATE fell by about 30 % against none, but multi_room's rose by
 65-75 %; without it, the L-shaped room kept most of its error; at a 0.003 share every
 held-out run improved on the fragment-level result.
+
+A fragment edge is one rigid fit of two fragments that may be bent, so it holds only near its
+anchors. So a second pass checks it frame by frame: from the first pass's poses, up to
+`FRAME_PAIRS_PER_EDGE` frames of the source fragment that see the overlap (at least
+`FRAME_PAIR_SPACING` frames apart) are each registered, by point-to-plane ICP of their own
+depth (2 cm, then 1 cm), to the target fragment's frame that sees most of what they see. A
+frame pair is kept when ICP overlaps (`FRAME_PAIR_MIN_FITNESS`), leaves no motion direction
+weak (`degeneracy.py`) and moved less than `FRAME_PAIR_MAX_DEVIATION` from the first pass;
+its point-to-plane information is converted like every edge's. A fragment edge with a kept
+frame pair is replaced by its frame pairs, and the graph is optimised again. On the 9
+held-out runs (BENCHMARKS.md, session 21) that lowered the mean ATE from 2.80 to 2.63 mm
+(8 runs better by 3-13 %, one 5 % worse); the kept pairs' median error was 1.6-2.5 mm.
 """
 from __future__ import annotations
 
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping, NamedTuple, Sequence
 
 import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
+from .degeneracy import point_to_plane_information, weak_directions
 from .fragments import boundary_odometry
-from .information import pose_graph_information
+from .information import point_to_plane_hessian, pose_graph_information
 from .inputs import RGBDSequence
-from .odometry import CheckedOdometry
+from .odometry import (CHECK_VOXEL, ICP_DISTANCE_VOXELS, CheckedOdometry, depth_cloud,
+                       transform_deviation)
 from .registration import verification_clouds
 from .sparse_optimization import optimize_pose_graph_sparse
 
@@ -45,6 +59,15 @@ reg = o3d.pipelines.registration
 # Share of its information the odometry between consecutive fragments keeps (module
 # docstring); the held-out mean ATE was flat within 1 % from 0.001 to 0.003.
 BOUNDARY_ODOMETRY_SHARE = 0.003
+# Frame pairs that check a fragment edge (module docstring): how many, how far apart in the
+# source fragment, the ICP scales (voxel, correspondence distance; metres), and the rules a
+# kept one passes. As measured on the held-out runs; not tuned further.
+FRAME_PAIRS_PER_EDGE = 6
+FRAME_PAIR_SPACING = 10
+FRAME_PAIR_SCALES = ((0.02, 0.05), (0.01, 0.02))
+FRAME_PAIR_ICP_ITERATIONS = 50
+FRAME_PAIR_MIN_FITNESS = 0.3
+FRAME_PAIR_MAX_DEVIATION = 0.01   # metres at 1 m, see `transform_deviation`
 
 
 def reexpress_edge(transformation: np.ndarray, hessian: np.ndarray,
@@ -99,10 +122,21 @@ def anchor_frame(points: np.ndarray, camera_poses: Sequence[np.ndarray],
     return int(np.argmax(counts)) if counts.any() else len(camera_poses) // 2
 
 
+class FramePair(NamedTuple):
+    """A kept frame pair checking fragment edge `edge` (module docstring): frame-graph nodes
+    source -> target, the ICP transformation and its point-to-plane Hessian (target side)."""
+    edge: int
+    source: int
+    target: int
+    transformation: np.ndarray
+    hessian: np.ndarray
+
+
 def frame_pose_graph(fragment_graphs: Sequence[reg.PoseGraph], fragment_graph: reg.PoseGraph,
                      anchors: Sequence[tuple[int, int]],
                      boundary_odometry: Sequence[tuple[int, np.ndarray, np.ndarray]] = (),
-                     stiffness: float = 1.0) -> reg.PoseGraph:
+                     stiffness: float = 1.0, frame_pairs: Sequence[FramePair] = ()
+                     ) -> reg.PoseGraph:
     """The frame-level pose graph (module docstring).
 
     `fragment_graphs[i]`: fragment node i's optimised frame graph (camera-to-fragment
@@ -112,7 +146,8 @@ def frame_pose_graph(fragment_graphs: Sequence[reg.PoseGraph], fragment_graph: r
     information) of the odometry from node s's last frame to node s+1's first frame, added
     with `BOUNDARY_ODOMETRY_SHARE` of that information. `stiffness` scales the (converted)
     information of the fragments' own edges: the larger, the less the fragments bend (in
-    the limit, the fragment-level problem). All edges certain.
+    the limit, the fragment-level problem). `frame_pairs` replace the anchor edges of the
+    fragment edges they check. All edges certain.
     """
     offsets = np.concatenate([[0], np.cumsum([len(g.nodes) for g in fragment_graphs])])
     graph = reg.PoseGraph()
@@ -132,7 +167,14 @@ def frame_pose_graph(fragment_graphs: Sequence[reg.PoseGraph], fragment_graph: r
             offsets[s + 1] - 1, offsets[s + 1], transformation,
             BOUNDARY_ODOMETRY_SHARE * pose_graph_information(information, transformation),
             uncertain=False))
-    for edge, (a, b) in zip(fragment_graph.edges, anchors):
+    for pair in frame_pairs:
+        graph.edges.append(reg.PoseGraphEdge(
+            pair.source, pair.target, pair.transformation,
+            pose_graph_information(pair.hessian, pair.transformation), uncertain=False))
+    checked = {pair.edge for pair in frame_pairs}
+    for k, (edge, (a, b)) in enumerate(zip(fragment_graph.edges, anchors)):
+        if k in checked:
+            continue
         s, t = edge.source_node_id, edge.target_node_id
         transformation, information = reexpress_edge(
             np.asarray(edge.transformation), np.asarray(edge.information),
@@ -143,23 +185,124 @@ def frame_pose_graph(fragment_graphs: Sequence[reg.PoseGraph], fragment_graph: r
     return graph
 
 
-def edge_anchors(clouds: Sequence[np.ndarray], fragment_graphs: Sequence[reg.PoseGraph],
-                 fragment_graph: reg.PoseGraph, intrinsic: o3d.camera.PinholeCameraIntrinsic,
-                 depth_min: float, depth_max: float, distance: float
-                 ) -> list[tuple[int, int]]:
-    """Anchor frames of every edge of `fragment_graph`: in each of its two fragments (points
-    `clouds`, frames `fragment_graphs`), the frame that sees most of the points that the
-    edge's transformation brings within `distance` of the other fragment."""
-    cameras = [[np.asarray(n.pose) for n in graph.nodes] for graph in fragment_graphs]
-    anchors = []
+def edge_overlaps(clouds: Sequence[np.ndarray], fragment_graph: reg.PoseGraph, distance: float
+                  ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """For every edge of `fragment_graph`, the points of its source and of its target
+    fragment (`clouds`, fragment coordinates) that the edge's transformation brings within
+    `distance` of the other fragment."""
+    overlaps = []
     for edge in fragment_graph.edges:
         s, t = edge.source_node_id, edge.target_node_id
         transformation = np.asarray(edge.transformation)
-        in_s = overlap_points(clouds[s], clouds[t], transformation, distance)
-        in_t = overlap_points(clouds[t], clouds[s], np.linalg.inv(transformation), distance)
-        anchors.append((anchor_frame(in_s, cameras[s], intrinsic, depth_min, depth_max),
-                        anchor_frame(in_t, cameras[t], intrinsic, depth_min, depth_max)))
-    return anchors
+        overlaps.append((overlap_points(clouds[s], clouds[t], transformation, distance),
+                         overlap_points(clouds[t], clouds[s], np.linalg.inv(transformation),
+                                        distance)))
+    return overlaps
+
+
+def edge_anchors(overlaps: Sequence[tuple[np.ndarray, np.ndarray]],
+                 fragment_graphs: Sequence[reg.PoseGraph], fragment_graph: reg.PoseGraph,
+                 intrinsic: o3d.camera.PinholeCameraIntrinsic, depth_min: float,
+                 depth_max: float) -> list[tuple[int, int]]:
+    """Anchor frames of every edge of `fragment_graph`: in each of its two fragments (frames
+    `fragment_graphs`), the frame that sees most of the edge's overlap (`edge_overlaps`)."""
+    cameras = [[np.asarray(n.pose) for n in graph.nodes] for graph in fragment_graphs]
+    return [(anchor_frame(in_s, cameras[edge.source_node_id], intrinsic, depth_min, depth_max),
+             anchor_frame(in_t, cameras[edge.target_node_id], intrinsic, depth_min, depth_max))
+            for edge, (in_s, in_t) in zip(fragment_graph.edges, overlaps)]
+
+
+def frame_pair_candidates(in_s: np.ndarray, transformation: np.ndarray,
+                          source_cameras: Sequence[np.ndarray],
+                          target_cameras: Sequence[np.ndarray],
+                          intrinsic: o3d.camera.PinholeCameraIntrinsic, depth_min: float,
+                          depth_max: float) -> list[tuple[int, int]]:
+    """Frame pairs (a in the source fragment, b in the target) to check a fragment edge
+    (source -> target `transformation`, overlap points `in_s` of the source): the frames
+    a that see most of the overlap, best first, at least `FRAME_PAIR_SPACING` apart, up to
+    `FRAME_PAIRS_PER_EDGE`; each with the target frame b that sees most of what a sees."""
+    counts = visible_counts(in_s, source_cameras, intrinsic, depth_min, depth_max)
+    chosen: list[int] = []
+    for a in np.argsort(-counts, kind="stable"):
+        if counts[a] == 0 or len(chosen) == FRAME_PAIRS_PER_EDGE:
+            break
+        if all(abs(int(a) - c) >= FRAME_PAIR_SPACING for c in chosen):
+            chosen.append(int(a))
+    pairs = []
+    for a in chosen:
+        pose = source_cameras[a]
+        depth = (in_s - pose[:3, 3]) @ pose[:3, 2]
+        seen = in_s[(depth > depth_min) & (depth < depth_max)]
+        seen = seen @ transformation[:3, :3].T + transformation[:3, 3]
+        pairs.append((a, int(np.argmax(visible_counts(seen, target_cameras, intrinsic,
+                                                       depth_min, depth_max)))))
+    return pairs
+
+
+class FramePairICP:
+    """Point-to-plane ICP between two frames' depth clouds (FRAME_PAIR_SCALES), the clouds
+    kept per frame and scale."""
+
+    def __init__(self, sequence: RGBDSequence, min_eigenvalue: float):
+        self.sequence, self.min_eigenvalue = sequence, min_eigenvalue
+        self._clouds: dict[tuple[int, float], o3d.geometry.PointCloud] = {}
+
+    def cloud(self, frame: int, voxel: float) -> o3d.geometry.PointCloud:
+        if (frame, voxel) not in self._clouds:
+            self._clouds[(frame, voxel)] = depth_cloud(self.sequence, frame, voxel)
+        return self._clouds[(frame, voxel)]
+
+    def __call__(self, source: int, target: int, init: np.ndarray
+                 ) -> tuple[str, np.ndarray, np.ndarray]:
+        """(verdict, source -> target, Hessian): verdict "kept", or why not ("overlap",
+        "weak", "moved")."""
+        transformation = np.asarray(init)
+        for voxel, distance in FRAME_PAIR_SCALES:
+            result = reg.registration_icp(
+                self.cloud(source, voxel), self.cloud(target, voxel), distance, transformation,
+                reg.TransformationEstimationPointToPlane(),
+                reg.ICPConvergenceCriteria(max_iteration=FRAME_PAIR_ICP_ITERATIONS))
+            transformation = np.asarray(result.transformation)
+        if result.fitness < FRAME_PAIR_MIN_FITNESS:
+            return "overlap", transformation, np.zeros((6, 6))
+        check = (self.cloud(source, CHECK_VOXEL), self.cloud(target, CHECK_VOXEL),
+                 transformation, ICP_DISTANCE_VOXELS * CHECK_VOXEL)
+        if self.min_eigenvalue and weak_directions(point_to_plane_information(*check),
+                                                   self.min_eigenvalue).shape[1]:
+            return "weak", transformation, np.zeros((6, 6))
+        if transform_deviation(transformation, init) > FRAME_PAIR_MAX_DEVIATION:
+            return "moved", transformation, np.zeros((6, 6))
+        return "kept", transformation, point_to_plane_hessian(*check)[0]
+
+
+def check_fragment_edges(sequence: RGBDSequence, config: Mapping[str, Any],
+                         fragment_graphs: Sequence[reg.PoseGraph],
+                         fragment_graph: reg.PoseGraph,
+                         overlaps: Sequence[tuple[np.ndarray, np.ndarray]],
+                         frame_ranges: Sequence[range], poses: Sequence[np.ndarray]
+                         ) -> tuple[list[FramePair], dict[str, int]]:
+    """The second pass's frame pairs (module docstring), registered from the first pass's
+    frame `poses` (camera-to-world, frame-graph node order); and how many pairs met each
+    verdict. Pairs of consecutive frames are left to the odometry."""
+    cameras = [[np.asarray(n.pose) for n in graph.nodes] for graph in fragment_graphs]
+    offsets = np.concatenate([[0], np.cumsum([len(g.nodes) for g in fragment_graphs])])
+    register = FramePairICP(sequence, config["odometry_degenerate_eigenvalue"])
+    kept, verdicts = [], {"kept": 0, "overlap": 0, "weak": 0, "moved": 0}
+    for k, (edge, (in_s, _)) in enumerate(zip(fragment_graph.edges, overlaps)):
+        s, t = edge.source_node_id, edge.target_node_id
+        for a, b in frame_pair_candidates(in_s, np.asarray(edge.transformation), cameras[s],
+                                          cameras[t], sequence.intrinsic, config["depth_min"],
+                                          sequence.depth_max):
+            source, target = offsets[s] + a, offsets[t] + b
+            if abs(frame_ranges[s][a] - frame_ranges[t][b]) <= 1:
+                continue
+            init = np.linalg.inv(poses[target]) @ poses[source]
+            verdict, transformation, hessian = register(frame_ranges[s][a],
+                                                        frame_ranges[t][b], init)
+            verdicts[verdict] += 1
+            if verdict == "kept":
+                kept.append(FramePair(k, int(source), int(target), transformation, hessian))
+    return kept, verdicts
 
 
 def odometry_between_fragments(sequence: RGBDSequence, config: Mapping[str, Any],
@@ -181,21 +324,39 @@ def odometry_between_fragments(sequence: RGBDSequence, config: Mapping[str, Any]
     return found
 
 
-def build_frame_pose_graph(fragment_graphs: Sequence[reg.PoseGraph],
+class FrameLevelSolution(NamedTuple):
+    """Stage 4c's result: the final frame graph (second pass) and its optimum, the anchors
+    of the fragment edges, the kept frame pairs and the frame-pair verdict counts."""
+    graph: reg.PoseGraph
+    optimized: reg.PoseGraph
+    anchors: list[tuple[int, int]]
+    frame_pairs: list[FramePair]
+    verdicts: dict[str, int]
+
+
+def solve_frame_pose_graph(fragment_graphs: Sequence[reg.PoseGraph],
                            fragment_graph: reg.PoseGraph,
                            clouds: Sequence[o3d.geometry.PointCloud], sequence: RGBDSequence,
                            frame_ranges: Sequence[range], config: Mapping[str, Any]
-                           ) -> tuple[reg.PoseGraph, list[tuple[int, int]]]:
-    """The frame-level graph of stage 4c and its anchors, from the fragments' optimised
-    graphs, clouds and frame ranges (in fragment-node order) and the final fragment-level
-    graph; overlap as the weak-edge rule measures it (`voxel_size` clouds, 1.4-voxel
-    correspondences)."""
+                           ) -> FrameLevelSolution:
+    """Stage 4c from the fragments' optimised graphs, clouds and frame ranges (in
+    fragment-node order) and the final fragment-level graph: the first pass's graph
+    optimised, its fragment edges checked by frame pairs, the second pass optimised. Overlap
+    as the weak-edge rule measures it (`voxel_size` clouds, 1.4-voxel correspondences)."""
     voxel = config["voxel_size"]
     points = [np.asarray(cloud.points) for cloud in verification_clouds(clouds, voxel)]
-    anchors = edge_anchors(points, fragment_graphs, fragment_graph, sequence.intrinsic,
-                           config["depth_min"], sequence.depth_max, 1.4 * voxel)
+    overlaps = edge_overlaps(points, fragment_graph, 1.4 * voxel)
+    anchors = edge_anchors(overlaps, fragment_graphs, fragment_graph, sequence.intrinsic,
+                           config["depth_min"], sequence.depth_max)
     boundary = odometry_between_fragments(sequence, config, fragment_graphs, frame_ranges)
-    return frame_pose_graph(fragment_graphs, fragment_graph, anchors, boundary), anchors
+    first = optimize_frame_pose_graph(frame_pose_graph(fragment_graphs, fragment_graph,
+                                                       anchors, boundary))
+    pairs, verdicts = check_fragment_edges(sequence, config, fragment_graphs, fragment_graph,
+                                           overlaps, frame_ranges,
+                                           [np.asarray(n.pose) for n in first.nodes])
+    graph = frame_pose_graph(fragment_graphs, fragment_graph, anchors, boundary,
+                             frame_pairs=pairs)
+    return FrameLevelSolution(graph, optimize_frame_pose_graph(graph), anchors, pairs, verdicts)
 
 
 def optimize_frame_pose_graph(graph: reg.PoseGraph) -> reg.PoseGraph:

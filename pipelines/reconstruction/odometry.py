@@ -70,14 +70,16 @@ def read_rgbd_image(sequence: RGBDSequence, index: int) -> o3d.geometry.RGBDImag
         convert_rgb_to_intensity=True)
 
 
-def depth_cloud(sequence: RGBDSequence, index: int) -> o3d.geometry.PointCloud:
-    """Frame `index`'s depth as a voxelised point cloud with normals (camera frame)."""
+def depth_cloud(sequence: RGBDSequence, index: int, voxel: float = CHECK_VOXEL
+                ) -> o3d.geometry.PointCloud:
+    """Frame `index`'s depth as a point cloud voxelised at `voxel` metres, with normals
+    (camera frame)."""
     _, depth = read_frame(sequence, index)
     cloud = o3d.geometry.PointCloud.create_from_depth_image(
         depth, sequence.intrinsic, depth_scale=sequence.depth_scale, depth_trunc=sequence.depth_max)
-    cloud = cloud.voxel_down_sample(CHECK_VOXEL)
+    cloud = cloud.voxel_down_sample(voxel)
     cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(
-        radius=NORMAL_RADIUS_VOXELS * CHECK_VOXEL, max_nn=30))
+        radius=NORMAL_RADIUS_VOXELS * voxel, max_nn=30))
     return cloud
 
 

@@ -7,7 +7,8 @@
                  `discover_loop_closures`, of the pairs the optimised poses overlap), second
                  optimisation
    frames        (RGB-D input, `frame_level_optimization`) a frame-level pose graph in
-                 which fragments bend where the fragment edges say so (`frame_graph.py`)
+                 which fragments bend where the fragment edges say so, those edges then
+                 checked frame by frame and the graph solved again (`frame_graph.py`)
 5. scene         all frames fused with the final poses; mesh, points, .glb, trajectories
 Each stage resumes from what an interrupted run finished (see `state.py`, `pair_cache.py`).
 """
@@ -28,7 +29,7 @@ from .config import read_config_file, unused_open3d_keys, validate_config
 from .fragments import (FRAGMENT_POINT_CLOUD, FRAGMENT_POSE_GRAPH_OPTIMIZED,
                         boundary_odometry, fragment_frame_ranges, fragment_poses,
                         make_fragment, warn_frames_without_depth)
-from .frame_graph import build_frame_pose_graph, optimize_frame_pose_graph
+from .frame_graph import FrameLevelSolution, solve_frame_pose_graph
 from .geometry_files import read_pose_graph, write_pose_graph
 from .inputs import FragmentSet, RGBDSequence, discover_input, read_fragment
 from .odometry import CheckedOdometry
@@ -55,8 +56,9 @@ PIPELINE_VERSION = "2"
 # fragments 6: the fragment optimisation weighs edges in Open3D's residual convention (5:
 # keyframe loop closures with a weak direction dropped); registration 6: the odometry edge
 # between fragments starts as stage 1's consecutive pairs (5: ICP guard rule); frames 3: the
-# fragments' own edges in Open3D's residual convention (2: the sparse solver, converged).
-STAGE_VERSIONS = {"fragments": 6, "registration": 6, "frames": 3}
+# fragments' own edges in Open3D's residual convention (2: the sparse solver, converged);
+# frames 4: fragment edges checked by frame pairs, a second pass.
+STAGE_VERSIONS = {"fragments": 6, "registration": 6, "frames": 4}
 
 # The config keys each stage's result depends on (its resume key hashes them).
 STAGE_SETTINGS = {
@@ -281,36 +283,36 @@ def _frame_level(run: _Run) -> bool:
 
 def run_frame_pose_graph(out: Path, sequence: RGBDSequence, config: Mapping[str, Any],
                          nodes: Sequence[int], final: o3d.pipelines.registration.PoseGraph,
-                         clouds: Sequence[o3d.geometry.PointCloud]) -> tuple[
-                             o3d.pipelines.registration.PoseGraph, list[tuple[int, int]],
-                             list[o3d.pipelines.registration.PoseGraph]]:
-    """Stage 4c's graph for run folder `out`: from the final fragment-level graph `final`,
-    whose nodes are fragments `nodes` (point clouds `clouds`, in node order), and those
-    fragments' stored optimised graphs. Also returns the anchors and the fragment graphs."""
+                         clouds: Sequence[o3d.geometry.PointCloud]
+                         ) -> tuple[FrameLevelSolution, list[o3d.pipelines.registration.PoseGraph]]:
+    """Stage 4c for run folder `out`: from the final fragment-level graph `final`, whose
+    nodes are fragments `nodes` (point clouds `clouds`, in node order), and those fragments'
+    stored optimised graphs. Also returns the fragment graphs."""
     inner = [read_pose_graph(out / FRAGMENT_POSE_GRAPH_OPTIMIZED.format(i)) for i in nodes]
     ranges = fragment_frame_ranges(len(sequence), config["n_frames_per_fragment"])
-    graph, anchors = build_frame_pose_graph(inner, final, clouds, sequence,
-                                            [ranges[i] for i in nodes], config)
-    return graph, anchors, inner
+    return solve_frame_pose_graph(inner, final, clouds, sequence, [ranges[i] for i in nodes],
+                                  config), inner
 
 
 def optimize_frames(run: _Run) -> dict[str, Any]:
     """Stage 4c: the frame-level pose graph from the final fragment-level graph, optimised."""
     final = read_pose_graph(run.out / REFINED_POSE_GRAPH_OPTIMIZED)
-    graph, anchors, inner = run_frame_pose_graph(
-        run.out, run.source, run.config, run.graph_nodes, final,
-        [run.clouds[i] for i in run.graph_nodes])
+    solution, inner = run_frame_pose_graph(run.out, run.source, run.config, run.graph_nodes,
+                                           final, [run.clouds[i] for i in run.graph_nodes])
+    graph, optimized = solution.graph, solution.optimized
     write_pose_graph(run.out / FRAME_POSE_GRAPH, graph)
-    optimized = optimize_frame_pose_graph(graph)
     write_pose_graph(run.out / FRAME_POSE_GRAPH_OPTIMIZED, optimized)
     shift = [np.linalg.norm(np.asarray(a.pose)[:3, 3] - np.asarray(b.pose)[:3, 3])
              for a, b in zip(graph.nodes, optimized.nodes)]
+    checked = {pair.edge for pair in solution.frame_pairs}
     return {"frames": len(graph.nodes), "edges": len(graph.edges),
-            "odometry_between_fragments": len(graph.edges) - len(final.edges) - sum(
-                len(g.edges) for g in inner),
+            "odometry_between_fragments": len(graph.edges) - len(final.edges) + len(checked)
+            - len(solution.frame_pairs) - sum(len(g.edges) for g in inner),
             "anchors": [[run.graph_nodes[edge.source_node_id], a,
                          run.graph_nodes[edge.target_node_id], b]
-                        for edge, (a, b) in zip(final.edges, anchors)],
+                        for edge, (a, b) in zip(final.edges, solution.anchors)],
+            "fragment_edges_checked_by_frame_pairs": len(checked),
+            "frame_pairs": solution.verdicts,
             "frame_shift_m": {"max": round(float(max(shift)), 6),
                               "rms": round(float(np.sqrt(np.mean(np.square(shift)))), 6)}}
 
