@@ -254,9 +254,12 @@ class FramePairICP:
 
     def __call__(self, source: int, target: int, init: np.ndarray
                  ) -> tuple[str, np.ndarray, np.ndarray]:
-        """(verdict, source -> target, Hessian): verdict "kept", or why not ("overlap",
-        "weak", "moved")."""
+        """(verdict, source -> target, Hessian): verdict "kept", or why not ("no depth": a
+        frame without depth within depth_max, "overlap", "weak", "moved")."""
         transformation = np.asarray(init)
+        if not (self.cloud(source, CHECK_VOXEL).has_points()
+                and self.cloud(target, CHECK_VOXEL).has_points()):
+            return "no depth", transformation, np.zeros((6, 6))
         for voxel, distance in FRAME_PAIR_SCALES:
             result = reg.registration_icp(
                 self.cloud(source, voxel), self.cloud(target, voxel), distance, transformation,
@@ -287,7 +290,7 @@ def check_fragment_edges(sequence: RGBDSequence, config: Mapping[str, Any],
     cameras = [[np.asarray(n.pose) for n in graph.nodes] for graph in fragment_graphs]
     offsets = np.concatenate([[0], np.cumsum([len(g.nodes) for g in fragment_graphs])])
     register = FramePairICP(sequence, config["odometry_degenerate_eigenvalue"])
-    kept, verdicts = [], {"kept": 0, "overlap": 0, "weak": 0, "moved": 0}
+    kept, verdicts = [], {"kept": 0, "no depth": 0, "overlap": 0, "weak": 0, "moved": 0}
     for k, (edge, (in_s, _)) in enumerate(zip(fragment_graph.edges, overlaps)):
         s, t = edge.source_node_id, edge.target_node_id
         for a, b in frame_pair_candidates(in_s, np.asarray(edge.transformation), cameras[s],
