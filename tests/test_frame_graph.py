@@ -1,6 +1,7 @@
 """Frame-level pose graph: edges re-expressed between anchor frames, fragments that bend."""
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -264,3 +265,19 @@ def test_frame_pair_icp_keeps_small_corrections_only():
             assert transform_deviation(transformation, logged) < 0.003
     assert verdicts == ["kept", "moved", "overlap"]
     assert np.linalg.eigvalsh(register(0, 2, logged)[2]).min() > 0
+
+
+@pytest.mark.skipif(not FRAMES.is_dir(), reason="../shared/data/rgbd_frames absent")
+def test_frame_pair_icp_passes_over_a_frame_without_depth(tmp_path):
+    """A sensor dropout (frame 2's depth all zero): the pair gets the verdict "no depth"
+    and no information, instead of Open3D's point-to-plane ICP aborting on an empty cloud."""
+    frames = Path(shutil.copytree(FRAMES, tmp_path / "frames"))
+    depth_path = frames / "depth" / "00002.png"
+    blank = np.zeros_like(np.asarray(o3d.io.read_image(str(depth_path))))
+    o3d.io.write_image(str(depth_path), o3d.geometry.Image(blank))
+    config = load_config(None, {})
+    register = FramePairICP(discover_rgbd_sequence(frames, config),
+                            config["odometry_degenerate_eigenvalue"])
+    poses = read_camera_poses_log(frames / "odometry.log")
+    verdict, _, hessian = register(0, 2, np.linalg.inv(poses[2]) @ poses[0])
+    assert verdict == "no depth" and not hessian.any()

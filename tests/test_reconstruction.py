@@ -127,6 +127,8 @@ def test_outputs_and_report(run):
     frames = o3d.io.read_pose_graph(str(out / "scene" / "frame_registration_optimized.json"))
     assert len(frames.nodes) == on_disk["stages"]["frames"]["frames"] == 5
     assert on_disk["stages"]["frames"]["odometry_between_fragments"] == 2
+    # all 5 frames lie within FRAME_PAIR_SPACING of each other: no frame pair is registered
+    assert sum(on_disk["stages"]["frames"]["frame_pairs"].values()) == 0
     assert on_disk["frame_level_optimization_used"]
     registration = on_disk["stages"]["registration"]
     assert registration["odometry_edges"] == 2 and registration["loop_closure_candidates"] == 1

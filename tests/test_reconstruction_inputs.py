@@ -110,8 +110,8 @@ def test_first_view_beyond_depth_max_warns_and_goes_on(frames):
 def test_a_frame_without_depth_is_left_out_with_a_warning(frames, tmp_path):
     """A sensor dropout (one all-zero depth image) in a real scan: the reconstruction goes
     on. The frame is named in one warning (made in a worker process, given in the caller's),
-    counted in the report, not fused, and its odometry fails (identity, weak edge) and its
-    frame pairs are skipped instead of aborting Open3D's ICP or TSDF."""
+    counted in the report, not fused, and its odometry fails (identity, weak edge) instead
+    of aborting Open3D's ICP or TSDF."""
     depth_path = frames / "depth" / "00002.png"
     blank = np.zeros_like(np.asarray(o3d.io.read_image(str(depth_path))))
     o3d.io.write_image(str(depth_path), o3d.geometry.Image(blank))
@@ -126,7 +126,6 @@ def test_a_frame_without_depth_is_left_out_with_a_warning(frames, tmp_path):
     assert report["stages"]["fragments"]["frames_without_depth"] == 1
     assert report["stages"]["fragments"]["odometry_failures"] == 1
     assert report["stages"]["scene"]["frames_without_depth"] == 1
-    assert report["stages"]["frames"]["frame_pairs"]["no depth"] >= 1
     assert report["stages"]["scene"]["mesh_vertices"] > 0
     trajectory = (tmp_path / "out" / "scene" / "trajectory.log").read_text().splitlines()
     assert len(trajectory) == 5 * 5

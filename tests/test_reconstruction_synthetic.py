@@ -20,6 +20,7 @@ def test_short_synthetic_sequence_ate_below_bound(tmp_path):
                          {"global_registration": "fpfh-ransac", "n_frames_per_fragment": 20,
                           "tsdf_cubic_size": 6.0})
     assert report["stages"]["registration"]["loop_closure_candidates"] == 1
+    assert report["stages"]["frames"]["frame_pairs"]["kept"] > 0
     result = evaluate_trajectory_files(tmp_path / "out" / "scene" / "trajectory.log",
                                        scene.path / "trajectory.log")
     assert result.summary["frames"] == 60

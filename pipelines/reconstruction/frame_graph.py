@@ -31,6 +31,10 @@ anchors. So a second pass checks it frame by frame: from the first pass's poses,
 `FRAME_PAIRS_PER_EDGE` frames of the source fragment that see the overlap (at least
 `FRAME_PAIR_SPACING` frames apart) are each registered, by point-to-plane ICP of their own
 depth (2 cm, then 1 cm), to the target fragment's frame that sees most of what they see. A
+pair of frames fewer than `FRAME_PAIR_SPACING` apart in time (across a fragment boundary) is
+left to the odometry: ICP of two near-identical views is no better than odometry, yet it would
+enter with full information, which session 18 measured to hurt for the odometry link itself
+(on the demo, BENCHMARKS.md session 22, such pairs were off by up to 9 mm at 1 m). A
 frame pair is kept when ICP overlaps (`FRAME_PAIR_MIN_FITNESS`), leaves no motion direction
 weak (`degeneracy.py`) and moved less than `FRAME_PAIR_MAX_DEVIATION` from the first pass;
 its point-to-plane information is converted like every edge's. A fragment edge with a kept
@@ -286,7 +290,8 @@ def check_fragment_edges(sequence: RGBDSequence, config: Mapping[str, Any],
                          ) -> tuple[list[FramePair], dict[str, int]]:
     """The second pass's frame pairs (module docstring), registered from the first pass's
     frame `poses` (camera-to-world, frame-graph node order); and how many pairs met each
-    verdict. Pairs of consecutive frames are left to the odometry."""
+    verdict. Pairs fewer than `FRAME_PAIR_SPACING` frames apart in time are left to the
+    odometry (module docstring)."""
     cameras = [[np.asarray(n.pose) for n in graph.nodes] for graph in fragment_graphs]
     offsets = np.concatenate([[0], np.cumsum([len(g.nodes) for g in fragment_graphs])])
     register = FramePairICP(sequence, config["odometry_degenerate_eigenvalue"])
@@ -297,7 +302,7 @@ def check_fragment_edges(sequence: RGBDSequence, config: Mapping[str, Any],
                                           cameras[t], sequence.intrinsic, config["depth_min"],
                                           sequence.depth_max):
             source, target = offsets[s] + a, offsets[t] + b
-            if abs(frame_ranges[s][a] - frame_ranges[t][b]) <= 1:
+            if abs(frame_ranges[s][a] - frame_ranges[t][b]) < FRAME_PAIR_SPACING:
                 continue
             init = np.linalg.inv(poses[target]) @ poses[source]
             verdict, transformation, hessian = register(frame_ranges[s][a],

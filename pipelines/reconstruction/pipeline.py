@@ -58,7 +58,7 @@ PIPELINE_VERSION = "2"
 # between fragments starts as stage 1's consecutive pairs (5: ICP guard rule); frames 3: the
 # fragments' own edges in Open3D's residual convention (2: the sparse solver, converged);
 # frames 4: fragment edges checked by frame pairs, a second pass.
-STAGE_VERSIONS = {"fragments": 6, "registration": 6, "frames": 4}
+STAGE_VERSIONS = {"fragments": 6, "registration": 6, "frames": 5}
 
 # The config keys each stage's result depends on (its resume key hashes them).
 STAGE_SETTINGS = {
