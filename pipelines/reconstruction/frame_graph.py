@@ -39,8 +39,9 @@ frame pair is kept when ICP overlaps (`FRAME_PAIR_MIN_FITNESS`), leaves no motio
 weak (`degeneracy.py`) and moved less than `FRAME_PAIR_MAX_DEVIATION` from the first pass;
 its point-to-plane information is converted like every edge's. A fragment edge with a kept
 frame pair is replaced by its frame pairs, and the graph is optimised again. On the 9
-held-out runs (BENCHMARKS.md, session 21) that lowered the mean ATE from 2.80 to 2.63 mm
-(8 runs better by 3-13 %, one 5 % worse); the kept pairs' median error was 1.6-2.5 mm.
+held-out runs (BENCHMARKS.md, sessions 21-22) that lowered the mean ATE from 2.79 to 2.63 mm
+(8 runs better by 2-14 %, one 11 % worse), and the demo's from 1.34 to 1.21 mm; the kept
+pairs' median error was 1.6-2.5 mm (session 21).
 """
 from __future__ import annotations
 
