@@ -21,6 +21,14 @@ def require_shared(*parts: str) -> Path:
     return path
 
 
+def blank_depth(path: Path) -> None:
+    """Make depth image `path` all zero (a sensor dropout); copies of ../shared are read-only."""
+    import open3d as o3d
+    path.chmod(0o644)
+    blank = np.zeros_like(np.asarray(o3d.io.read_image(str(path))))
+    o3d.io.write_image(str(path), o3d.geometry.Image(blank))
+
+
 @pytest.fixture(scope="session")
 def golden_state_dict():
     """The reference's deterministic test weights for a config name."""

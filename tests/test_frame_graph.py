@@ -9,6 +9,7 @@ import open3d as o3d
 import pytest
 from scipy.spatial.transform import Rotation
 
+from conftest import blank_depth
 from pipelines.io_formats import read_camera_poses_log
 from pipelines.reconstruction.config import load_config
 from pipelines.reconstruction.frame_graph import (BOUNDARY_ODOMETRY_SHARE, FRAME_PAIR_SPACING,
@@ -272,9 +273,7 @@ def test_frame_pair_icp_passes_over_a_frame_without_depth(tmp_path):
     """A sensor dropout (frame 2's depth all zero): the pair gets the verdict "no depth"
     and no information, instead of Open3D's point-to-plane ICP aborting on an empty cloud."""
     frames = Path(shutil.copytree(FRAMES, tmp_path / "frames"))
-    depth_path = frames / "depth" / "00002.png"
-    blank = np.zeros_like(np.asarray(o3d.io.read_image(str(depth_path))))
-    o3d.io.write_image(str(depth_path), o3d.geometry.Image(blank))
+    blank_depth(frames / "depth" / "00002.png")
     config = load_config(None, {})
     register = FramePairICP(discover_rgbd_sequence(frames, config),
                             config["odometry_degenerate_eigenvalue"])

@@ -15,6 +15,7 @@ import open3d as o3d
 import pygltflib
 import pytest
 
+from conftest import blank_depth
 from pipelines import reconstruct
 from pipelines.evaluation.trajectory import evaluate_trajectory_files
 from pipelines.io_formats import read_camera_poses_log, read_trajectory_log
@@ -57,10 +58,7 @@ def test_an_error_in_a_worker_is_the_pipeline_error(tmp_path):
     frames = tmp_path / "frames"
     shutil.copytree(FRAMES, frames)
     for name in ("00002.png", "00003.png"):
-        path = frames / "depth" / name
-        path.chmod(0o644)
-        blank = np.zeros_like(np.asarray(o3d.io.read_image(str(path))))
-        o3d.io.write_image(str(path), o3d.geometry.Image(blank))
+        blank_depth(frames / "depth" / name)
     with pytest.raises(ValueError, match=r"fragment 1 \(frames 2-3\) fused to an empty "
                        "point cloud"):
         reconstruct(frames, tmp_path / "out", CONFIG)

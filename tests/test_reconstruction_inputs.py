@@ -11,6 +11,7 @@ import pytest
 from click.testing import CliRunner
 
 from cli import main
+from conftest import blank_depth
 from pipelines import reconstruct
 from pipelines.reconstruction.cli import metres_or_auto
 from pipelines.reconstruction.config import DEFAULT_CONFIG, load_config
@@ -112,9 +113,7 @@ def test_a_frame_without_depth_is_left_out_with_a_warning(frames, tmp_path):
     on. The frame is named in one warning (made in a worker process, given in the caller's),
     counted in the report, not fused, and its odometry fails (identity, weak edge) instead
     of aborting Open3D's ICP or TSDF."""
-    depth_path = frames / "depth" / "00002.png"
-    blank = np.zeros_like(np.asarray(o3d.io.read_image(str(depth_path))))
-    o3d.io.write_image(str(depth_path), o3d.geometry.Image(blank))
+    blank_depth(frames / "depth" / "00002.png")
     with pytest.warns(UserWarning) as caught:
         report = reconstruct(frames, tmp_path / "out", {
             "global_registration": "fpfh-ransac", "n_frames_per_fragment": 2,

@@ -57,7 +57,8 @@ PIPELINE_VERSION = "2"
 # keyframe loop closures with a weak direction dropped); registration 6: the odometry edge
 # between fragments starts as stage 1's consecutive pairs (5: ICP guard rule); frames 3: the
 # fragments' own edges in Open3D's residual convention (2: the sparse solver, converged);
-# frames 4: fragment edges checked by frame pairs, a second pass.
+# frames 4: fragment edges checked by frame pairs, a second pass (5: pairs under
+# FRAME_PAIR_SPACING frames apart in time left to the odometry; "no depth" verdict).
 STAGE_VERSIONS = {"fragments": 6, "registration": 6, "frames": 5}
 
 # The config keys each stage's result depends on (its resume key hashes them).
