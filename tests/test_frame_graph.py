@@ -239,11 +239,25 @@ def test_frame_pairs_are_the_frames_that_see_the_overlap_spaced_apart():
     seeing = range(5, 26)
     source = [np.identity(4) if i in seeing else looking_back for i in range(30)]
     target = [looking_back, np.identity(4), looking_back]
-    pairs = frame_pair_candidates(ahead, np.identity(4), source, target, intrinsic, 0.3, 3.0)
+    pairs = frame_pair_candidates(ahead, np.identity(4), source, target, intrinsic, 0.3, 3.0,
+                                  range(500, 530), range(0, 3))
     assert pairs == [(5, 1), (5 + FRAME_PAIR_SPACING, 1), (5 + 2 * FRAME_PAIR_SPACING, 1)]
     many = frame_pair_candidates(ahead, np.identity(4), [np.identity(4)] * 100, target,
-                                 intrinsic, 0.3, 3.0)
+                                 intrinsic, 0.3, 3.0, range(500, 600), range(0, 3))
     assert [a for a, _ in many] == [FRAME_PAIR_SPACING * i for i in range(FRAME_PAIRS_PER_EDGE)]
+
+
+def test_frame_pairs_near_in_time_give_their_place_to_frames_further_away():
+    """Consecutive fragments (target frames 70-99, source 100-129): the source frames that
+    see the overlap first are within FRAME_PAIR_SPACING of the target's last frame, which
+    alone sees it; they are passed over, not chosen and then dropped."""
+    intrinsic, ahead, looking_back = _three_points_ahead()
+    source = [np.identity(4) if i <= 20 else looking_back for i in range(30)]
+    target = [looking_back] * 29 + [np.identity(4)]
+    pairs = frame_pair_candidates(ahead, np.identity(4), source, target, intrinsic, 0.3, 3.0,
+                                  range(100, 130), range(70, 100))
+    first = FRAME_PAIR_SPACING - 1          # frame 100 + first is FRAME_PAIR_SPACING after 99
+    assert pairs == [(first, 29), (first + FRAME_PAIR_SPACING, 29)]
 
 
 @pytest.mark.skipif(not FRAMES.is_dir(), reason="../shared/data/rgbd_frames absent")

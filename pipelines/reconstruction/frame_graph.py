@@ -34,14 +34,17 @@ depth (2 cm, then 1 cm), to the target fragment's frame that sees most of what t
 pair of frames fewer than `FRAME_PAIR_SPACING` apart in time (across a fragment boundary) is
 left to the odometry: ICP of two near-identical views is no better than odometry, yet it would
 enter with full information, which session 18 measured to hurt for the odometry link itself
-(on the demo, BENCHMARKS.md session 22, such pairs were off by up to 9 mm at 1 m). A
+(on the demo, BENCHMARKS.md session 22, such pairs were off by up to 9 mm at 1 m). Such a
+pair is passed over while the frames are chosen, so the next frame that sees the overlap
+takes its place: the edges between consecutive fragments, whose best-seeing frames lie at
+the boundary, get pairs further from it. A
 frame pair is kept when ICP overlaps (`FRAME_PAIR_MIN_FITNESS`), leaves no motion direction
 weak (`degeneracy.py`) and moved less than `FRAME_PAIR_MAX_DEVIATION` from the first pass;
 its point-to-plane information is converted like every edge's. A fragment edge with a kept
 frame pair is replaced by its frame pairs, and the graph is optimised again. On the 9
-held-out runs (BENCHMARKS.md, sessions 21-22) that lowered the mean ATE from 2.79 to 2.63 mm
-(8 runs better by 2-14 %, one 11 % worse), and the demo's from 1.34 to 1.21 mm; the kept
-pairs' median error was 1.6-2.5 mm (session 21).
+held-out runs (BENCHMARKS.md, sessions 21-23) that lowered the mean ATE from 2.79 to 2.52 mm
+(2.63 mm before near-in-time pairs were passed over), and the demo's from 1.34 to 1.26 mm
+(1.21 mm before); the kept pairs' median error was 1.6-2.5 mm (session 21).
 """
 from __future__ import annotations
 
@@ -221,26 +224,30 @@ def frame_pair_candidates(in_s: np.ndarray, transformation: np.ndarray,
                           source_cameras: Sequence[np.ndarray],
                           target_cameras: Sequence[np.ndarray],
                           intrinsic: o3d.camera.PinholeCameraIntrinsic, depth_min: float,
-                          depth_max: float) -> list[tuple[int, int]]:
+                          depth_max: float, source_times: Sequence[int],
+                          target_times: Sequence[int]) -> list[tuple[int, int]]:
     """Frame pairs (a in the source fragment, b in the target) to check a fragment edge
     (source -> target `transformation`, overlap points `in_s` of the source): the frames
     a that see most of the overlap, best first, at least `FRAME_PAIR_SPACING` apart, up to
-    `FRAME_PAIRS_PER_EDGE`; each with the target frame b that sees most of what a sees."""
+    `FRAME_PAIRS_PER_EDGE`; each with the target frame b that sees most of what a sees.
+    `source_times`, `target_times`: the fragments' frame indices in the sequence; a pair
+    fewer than `FRAME_PAIR_SPACING` apart in time is passed over (left to the odometry), so
+    it does not take the place of a frame further away."""
     counts = visible_counts(in_s, source_cameras, intrinsic, depth_min, depth_max)
-    chosen: list[int] = []
+    pairs: list[tuple[int, int]] = []
     for a in np.argsort(-counts, kind="stable"):
-        if counts[a] == 0 or len(chosen) == FRAME_PAIRS_PER_EDGE:
+        if counts[a] == 0 or len(pairs) == FRAME_PAIRS_PER_EDGE:
             break
-        if all(abs(int(a) - c) >= FRAME_PAIR_SPACING for c in chosen):
-            chosen.append(int(a))
-    pairs = []
-    for a in chosen:
+        if any(abs(int(a) - c) < FRAME_PAIR_SPACING for c, _ in pairs):
+            continue
         pose = source_cameras[a]
         depth = (in_s - pose[:3, 3]) @ pose[:3, 2]
         seen = in_s[(depth > depth_min) & (depth < depth_max)]
         seen = seen @ transformation[:3, :3].T + transformation[:3, 3]
-        pairs.append((a, int(np.argmax(visible_counts(seen, target_cameras, intrinsic,
-                                                       depth_min, depth_max)))))
+        b = int(np.argmax(visible_counts(seen, target_cameras, intrinsic, depth_min,
+                                         depth_max)))
+        if abs(source_times[a] - target_times[b]) >= FRAME_PAIR_SPACING:
+            pairs.append((int(a), b))
     return pairs
 
 
@@ -291,8 +298,7 @@ def check_fragment_edges(sequence: RGBDSequence, config: Mapping[str, Any],
                          ) -> tuple[list[FramePair], dict[str, int]]:
     """The second pass's frame pairs (module docstring), registered from the first pass's
     frame `poses` (camera-to-world, frame-graph node order); and how many pairs met each
-    verdict. Pairs fewer than `FRAME_PAIR_SPACING` frames apart in time are left to the
-    odometry (module docstring)."""
+    verdict."""
     cameras = [[np.asarray(n.pose) for n in graph.nodes] for graph in fragment_graphs]
     offsets = np.concatenate([[0], np.cumsum([len(g.nodes) for g in fragment_graphs])])
     register = FramePairICP(sequence, config["odometry_degenerate_eigenvalue"])
@@ -301,10 +307,8 @@ def check_fragment_edges(sequence: RGBDSequence, config: Mapping[str, Any],
         s, t = edge.source_node_id, edge.target_node_id
         for a, b in frame_pair_candidates(in_s, np.asarray(edge.transformation), cameras[s],
                                           cameras[t], sequence.intrinsic, config["depth_min"],
-                                          sequence.depth_max):
+                                          sequence.depth_max, frame_ranges[s], frame_ranges[t]):
             source, target = offsets[s] + a, offsets[t] + b
-            if abs(frame_ranges[s][a] - frame_ranges[t][b]) < FRAME_PAIR_SPACING:
-                continue
             init = np.linalg.inv(poses[target]) @ poses[source]
             verdict, transformation, hessian = register(frame_ranges[s][a],
                                                         frame_ranges[t][b], init)

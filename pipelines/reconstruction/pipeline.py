@@ -58,8 +58,9 @@ PIPELINE_VERSION = "2"
 # between fragments starts as stage 1's consecutive pairs (5: ICP guard rule); frames 3: the
 # fragments' own edges in Open3D's residual convention (2: the sparse solver, converged);
 # frames 4: fragment edges checked by frame pairs, a second pass (5: pairs under
-# FRAME_PAIR_SPACING frames apart in time left to the odometry; "no depth" verdict).
-STAGE_VERSIONS = {"fragments": 6, "registration": 6, "frames": 5}
+# FRAME_PAIR_SPACING frames apart in time left to the odometry; "no depth" verdict; 6: such
+# pairs passed over while the frames are chosen).
+STAGE_VERSIONS = {"fragments": 6, "registration": 6, "frames": 6}
 
 # The config keys each stage's result depends on (its resume key hashes them).
 STAGE_SETTINGS = {
