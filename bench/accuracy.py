@@ -1,4 +1,22 @@
-"""Registration recall of GeoTransformer vs Open3D FPFH + RANSAC on held-out synthetic pairs.
+"""Registration accuracy of GeoTransformer beside the classical back-ends, on real or
+held-out synthetic pairs.
+
+Real pairs (the acceptance benchmark), stage by stage:
+
+    python bench/accuracy.py --real ../shared/data/real_validation [--weights CHECKPOINT]
+        [--orientations 1] [--backends geotransformer,fpfh-ransac,kiss-matcher] [--seeds 3]
+        [--synthetic-pairs 60] [--output result.json] [--markdown]
+
+prints per pair and per band (3DMatch > 30 % overlap, 3DLoMatch 10-30 %) the paper's stage
+metrics (`pipelines.evaluation.stage_metrics`): patch inlier ratio (PIR, coarse matching),
+inlier ratio (IR, fine matching), feature-matching recall (FMR), RRE / RTE of the registered
+pairs, registration recall (RR: mean source-point displacement < 0.2 m) and the median
+seconds per pair of GeoTransformer (one network pass unless --orientations), FPFH + RANSAC
+5 cm (each of --seeds seeds; IR of its mutual FPFH matches) and KISS-Matcher 5 cm, all in
+one run. `--synthetic-pairs N` adds N non-consecutive held-out synthetic pairs (band
+"synthetic") from --data, the same metrics beside the real ones.
+
+Held-out synthetic scenes, registration recall over the 3DMatch protocol:
 
     python bench/accuracy.py [--weights CHECKPOINT] [--scenes 7] [--frames 1000] [--seed 9000] [--data DIR]
                              [--backends geotransformer,fpfh-ransac]
@@ -16,6 +34,7 @@ acceptance figures come from a run with both.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -79,6 +98,56 @@ def demo_pair_rmse(weights: str | None) -> float | None:
     return transformation_rmse(estimate, gt, info)
 
 
+REAL_BACKENDS = ("geotransformer", "fpfh-ransac", "kiss-matcher")
+STAGE_COLUMNS = ("pairs", "PIR", "IR", "FMR", "RR", "RRE", "RTE", "seconds")
+
+
+def _cell(value) -> str:
+    return "-" if value is None else f"{value:.0f}" if isinstance(value, int) else f"{value:.3f}"
+
+
+def stage_lines(table: dict, markdown: bool) -> list[str]:
+    """One line per back-end and band: the summary columns (PIR / IR only where measured)."""
+    header = ["backend", "band", *STAGE_COLUMNS]
+    rows = [[backend, band, *(_cell(summary.get(key)) for key in STAGE_COLUMNS)]
+            for backend, bands in table.items() for band, summary in bands.items()]
+    if markdown:
+        return ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)] + \
+            ["| " + " | ".join(row) + " |" for row in rows]
+    return ["".join(f"{cell:>15}" if k < 2 else f"{cell:>9}" for k, cell in enumerate(line))
+            for line in [header] + rows]
+
+
+def real_benchmark(args: argparse.Namespace) -> None:
+    """Stage metrics of every back-end on the real pairs (and synthetic ones), one run."""
+    import o3d_geotr
+    from pipelines.evaluation import stage_metrics
+    backends = tuple(name.strip() for name in args.backends.split(",") if name.strip())
+    unknown = sorted(set(backends) - set(REAL_BACKENDS))
+    if unknown or not backends:
+        raise SystemExit(f"--backends takes a comma-separated subset of {', '.join(REAL_BACKENDS)}, "
+                         f"got {args.backends!r}")
+    pairs = stage_metrics.read_real_pairs(args.real)
+    if args.synthetic_pairs:
+        folder = held_out_scenes(args.data, args.scenes, args.seed, args.frames)
+        pairs += stage_metrics.read_fragment_pairs(folder / "3DMatch", "synthetic", folder,
+                                                   args.synthetic_pairs)
+    model = o3d_geotr.load_model(args.weights) if "geotransformer" in backends else None
+    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+        rows = stage_metrics.evaluate(pairs, model, backends, tuple(range(args.seeds)),
+                                      args.orientations)
+    for row in rows:
+        measured = "  ".join(f"{key} {row[key]:.3f}" for key in ("PIR", "IR", "RMSE", "RRE", "RTE", "seconds")
+                             if key in row)
+        print(f"{row['pair']:<40}{row['band']:<10}{row['backend']:<15}seed {row['seed']}  {measured}")
+    table = stage_metrics.band_table(rows)
+    print("\n".join(stage_lines(table, args.markdown)))
+    if args.output:
+        args.output.write_text(json.dumps({"weights": args.weights or "bundled",
+                                           "orientations": args.orientations,
+                                           "table": table, "rows": rows}, indent=1))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--weights", default=None, help="GeoTransformer checkpoint (default: bundled)")
@@ -87,9 +156,23 @@ def main() -> None:
     parser.add_argument("--frames", type=int, default=1000, help="RGB-D frames per held-out scene")
     parser.add_argument("--seed", type=int, default=9000, help="held-out seed (training uses others)")
     parser.add_argument("--data", type=Path, default=Path.home() / ".cache" / "o3d_geotr" / "heldout-1000")
-    parser.add_argument("--backends", default=",".join(BACKENDS),
-                        help="comma-separated back-ends to run (default: both)")
+    parser.add_argument("--backends", default=None,
+                        help="comma-separated back-ends to run (default: all of the mode's)")
+    parser.add_argument("--real", type=Path, default=None,
+                        help="folder of real pairs (../shared/data/real_validation layout)")
+    parser.add_argument("--orientations", type=int, default=1,
+                        help="GeoTransformer passes with --real (1: the shipped default)")
+    parser.add_argument("--seeds", type=int, default=3, help="FPFH + RANSAC seeds with --real")
+    parser.add_argument("--synthetic-pairs", type=int, default=0,
+                        help="with --real: also this many held-out synthetic pairs from --data")
+    parser.add_argument("--output", type=Path, default=None, help="with --real: JSON of every row")
+    parser.add_argument("--markdown", action="store_true", help="with --real: a markdown table")
     args = parser.parse_args()
+    if args.real is not None:
+        args.backends = args.backends or ",".join(REAL_BACKENDS)
+        real_benchmark(args)
+        return
+    args.backends = args.backends or ",".join(BACKENDS)
     backends = tuple(name.strip() for name in args.backends.split(",") if name.strip())
     unknown = sorted(set(backends) - set(BACKENDS))
     if unknown or not backends:

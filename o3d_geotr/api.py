@@ -175,19 +175,36 @@ class GeoTransformerRegistration:
         return Correspondences(src_pts, ref_pts, scores, _nearest_rows(src, src_pts),
                                _nearest_rows(ref, ref_pts), transform, timings, best.counts)
 
-    def _network_pass(self, src_points: np.ndarray, ref_points: np.ndarray, motion: np.ndarray,
-                      timings: dict) -> _Pass:
-        """One network pass on the source moved by `motion` (model units): correspondences
-        and transform mapped back to the unmoved source, and the pass's point counts."""
+    def _forward(self, src_points: np.ndarray, ref_points: np.ndarray, timings: dict):
+        """(pyramid, raw network output) of one pass on model-frame points."""
         t0 = time.perf_counter()
-        moved = apply_motion(src_points, motion).astype(np.float32)
-        pyramid = self.model.pyramid(ref_points, moved, self._limits(ref_points, moved))
-        self._check_superpoints(pyramid, len(ref_points), len(moved))
+        pyramid = self.model.pyramid(ref_points, src_points, self._limits(ref_points, src_points))
+        self._check_superpoints(pyramid, len(ref_points), len(src_points))
         timings["preprocess"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         with torch.no_grad():
             out = self.model(pyramid)
         timings["network"] += time.perf_counter() - t0
+        return pyramid, out
+
+    def network_output(self, source, target, voxel_size: float | str | None = MODEL_VOXEL,
+                       scale: float | None = None, max_points: int | None = 30000,
+                       seed: int = 0) -> tuple[dict, np.ndarray, np.ndarray]:
+        """The raw output of one network pass (superpoint matches, patches, point matches,
+        LGR estimate; model units) with the source and target points the network saw: the
+        stage-by-stage view behind `match(orientations=1)`, for diagnostics."""
+        voxel_size = self.input_voxel_size(voxel_size)
+        src = self._prepare(source, "source", voxel_size, scale, max_points, seed)
+        ref = self._prepare(target, "target", voxel_size, scale, max_points, seed)
+        _, out = self._forward(src.points, ref.points, {"preprocess": 0.0, "network": 0.0})
+        return out, src.points, ref.points
+
+    def _network_pass(self, src_points: np.ndarray, ref_points: np.ndarray, motion: np.ndarray,
+                      timings: dict) -> _Pass:
+        """One network pass on the source moved by `motion` (model units): correspondences
+        and transform mapped back to the unmoved source, and the pass's point counts."""
+        moved = apply_motion(src_points, motion).astype(np.float32)
+        pyramid, out = self._forward(moved, ref_points, timings)
         back = np.linalg.inv(motion)
         src_pts = apply_motion(out["src_corr_points"].double().cpu().numpy(), back)
         transform = out["estimated_transform"].double().cpu().numpy() @ motion

@@ -6,6 +6,7 @@ and returns an `open3d.pipelines.registration.RegistrationResult` (source -> tar
 """
 from __future__ import annotations
 
+import numpy as np
 import open3d as o3d
 
 reg = o3d.pipelines.registration
@@ -52,3 +53,29 @@ def registration_fgr(source: o3d.geometry.PointCloud, target: o3d.geometry.Point
     option = reg.FastGlobalRegistrationOption(maximum_correspondence_distance=0.5 * voxel_size)
     return reg.registration_fgr_based_on_feature_matching(
         src_down, tgt_down, src_fpfh, tgt_fpfh, option)
+
+
+def registration_kiss_matcher(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
+                              voxel_size: float = 0.05) -> reg.RegistrationResult:
+    """KISS-Matcher (Lim et al., ICRA 2025: faster PFH, graph-theoretic outlier pruning, a
+    certifiable robust solver) with its own defaults at `voxel_size`; deterministic.
+
+    An optional extra (`pip install kiss-matcher`). `fitness` / `inlier_rmse` are Open3D's
+    evaluation at 1.5 x voxel, as the other back-ends report them; a solution the solver
+    marks invalid gives an empty result (identity, fitness 0)."""
+    try:
+        import kiss_matcher
+    except ImportError:
+        raise ValueError("the kiss-matcher back-end needs the KISS-Matcher package: "
+                         "pip install kiss-matcher (or pip install 'o3d_geotr[kiss]')") from None
+    matcher = kiss_matcher.KISSMatcher(kiss_matcher.KISSMatcherConfig(voxel_size))
+    solution = matcher.estimate(np.asarray(source.points, dtype=np.float32),
+                                np.asarray(target.points, dtype=np.float32))
+    if not solution.valid:
+        return reg.RegistrationResult()      # identity, fitness 0: no estimate
+    transformation = np.eye(4)
+    transformation[:3, :3] = np.asarray(solution.rotation)
+    transformation[:3, 3] = np.asarray(solution.translation).ravel()
+    result = reg.evaluate_registration(source, target, 1.5 * voxel_size, transformation)
+    result.transformation = transformation
+    return result

@@ -17,9 +17,9 @@ import open3d as o3d
 
 from pipelines.io_formats import atomic_write_text
 from pipelines.reconstruction.atomic import write_with_open3d
+from pipelines.reconstruction.config import BACKENDS
 
 OPEN3D_CLOUD_SUFFIXES = {".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts"}
-BACKENDS = ("geotransformer", "fpfh-ransac", "fgr")
 
 
 class InputFileError(click.ClickException):
@@ -59,6 +59,9 @@ def run_backend(backend: str, source, target, model: str | None, config: str, vo
     if backend == "fgr":
         from o3d_geotr.baselines import registration_fgr
         return registration_fgr(source, target, voxel_size=voxel_size, seed=seed)
+    if backend == "kiss-matcher":
+        from o3d_geotr.baselines import registration_kiss_matcher
+        return registration_kiss_matcher(source, target, voxel_size=voxel_size)
     import o3d_geotr
     registration = o3d_geotr.load_model(model, config=config, device=device)
     return o3d_geotr.registration_geotransformer(source, target, model=registration,
@@ -82,7 +85,7 @@ def result_dict(result, seconds: float, backend: str) -> dict:
               help="Model config of a released checkpoint: 3dmatch, kitti, modelnet (+ -lite).")
 @click.option("--voxel-size", type=float, default=None,
               help="Voxel size in metres (default: the model's own for geotransformer; 0.05 for "
-                   "fpfh-ransac/fgr).")
+                   "the classical back-ends).")
 @click.option("--scale", type=float, default=None, help="Factor to metres, e.g. 0.001 for millimetres.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--orientations", type=click.IntRange(min=1), default=None,

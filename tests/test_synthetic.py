@@ -371,3 +371,24 @@ def test_fusion_leaves_out_a_frame_without_depth_in_range():
     assert fusion.frames == 0
     fusion.integrate(np.full((48, 64), 1000, np.uint16), color, np.identity(4))
     assert fusion.frames == 1
+
+
+def test_kinect_v1_model_follows_nguyen_and_adds_flying_pixels_and_holes():
+    """The kinect-v1 sensor: axial spread at 2 m near Nguyen et al.'s sigma_z (6.1 mm)
+    beside the disparity steps, depths between the two sides of a jump (flying pixels),
+    and blobs without depth; icl-nuim has no pixel between the sides."""
+    from pipelines.synthetic.noise import nguyen_axial_sigma
+    facing = np.ones((240, 320), np.float32)
+    assert nguyen_axial_sigma(np.float32(2.0), np.float32(1.0)) == pytest.approx(0.006064, abs=1e-5)
+    plane = np.full((240, 320), 2.0, np.float32)
+    kinect = noisy_depth(plane, facing, np.random.default_rng(0), 0.4, 5.0, "kinect-v1")
+    icl = noisy_depth(plane, facing, np.random.default_rng(0), 0.4, 5.0, "icl-nuim")
+    assert np.std(kinect[kinect > 0]) > 1.3 * np.std(icl[icl > 0])
+    assert 0.001 < (kinect == 0).mean() < 0.2 and (icl == 0).mean() == 0   # holes
+    step = np.full((240, 320), 1.0, np.float32)
+    step[:, 160:] = 3.0
+    between = {sensor: ((out > 1.2) & (out < 2.8)).sum() for sensor in ("icl-nuim", "kinect-v1")
+               for out in [noisy_depth(step, facing, np.random.default_rng(1), 0.4, 5.0, sensor)]}
+    assert between["icl-nuim"] == 0 and between["kinect-v1"] > 20
+    with pytest.raises(ValueError, match="sensor"):
+        noisy_depth(plane, facing, np.random.default_rng(0), 0.4, 5.0, "lidar")

@@ -1,7 +1,7 @@
 """Training augmentation of the reference (PREDATOR's): a random rotation of one of the two
 clouds, folded into the gt transform, uniform noise, and a random point limit; optionally,
-for real scans, partial-view crops and a global scale jitter (both off by default, as in
-the reference)."""
+for real scans, partial-view crops, a global scale jitter and Gaussian surface thickness (all
+off by default, as in the reference)."""
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -21,11 +21,16 @@ class AugmentConfig:
     crop: float = 0.0                # chance per cloud of a partial-view crop (0: never)
     crop_keep: float = 0.7           # a crop cuts a slab off one side, keeping >= this fraction
     scale: float = 0.0               # both clouds scaled by a factor uniform in [1 - x, 1 + x]
+    thickness: float = 0.0           # Gaussian noise of this sigma (metres) per coordinate: the
+    #   surface thickness of real fused fragments (about 1 cm at 5 cm voxels against 1 mm for
+    #   synthetic ones, bench/fragment_resemblance.py)
 
     def __post_init__(self) -> None:
-        if not (0.0 <= self.crop <= 1.0 and 0.0 < self.crop_keep <= 1.0 and 0.0 <= self.scale < 1.0):
-            raise ValueError("augment: crop must be in [0, 1], crop_keep in (0, 1], scale in [0, 1); "
-                             f"got crop={self.crop}, crop_keep={self.crop_keep}, scale={self.scale}")
+        if not (0.0 <= self.crop <= 1.0 and 0.0 < self.crop_keep <= 1.0 and 0.0 <= self.scale < 1.0
+                and 0.0 <= self.thickness < 0.1):
+            raise ValueError("augment: crop must be in [0, 1], crop_keep in (0, 1], scale in [0, 1), "
+                             f"thickness in [0, 0.1) m; got crop={self.crop}, crop_keep={self.crop_keep}, "
+                             f"scale={self.scale}, thickness={self.thickness}")
 
 
 def limit_points(points: np.ndarray, limit: int | None, rng: np.random.Generator) -> np.ndarray:
@@ -76,6 +81,9 @@ def augment_pair(ref: np.ndarray, src: np.ndarray, transform: np.ndarray, cfg: A
     if cfg.scale > 0:
         factor = rng.uniform(1.0 - cfg.scale, 1.0 + cfg.scale)
         ref, src, translation = ref * factor, src * factor, translation * factor
+    if cfg.thickness > 0:
+        ref = ref + rng.normal(0.0, cfg.thickness, ref.shape)
+        src = src + rng.normal(0.0, cfg.thickness, src.shape)
     out = np.eye(4)
     out[:3, :3], out[:3, 3] = rotation, translation
     return ref, src, out

@@ -1,4 +1,5 @@
-"""Global registration back-ends for loop closures: `geotransformer`, `fpfh-ransac`, `fgr`.
+"""Global registration back-ends for loop closures: `geotransformer`, `fpfh-ransac`, `fgr`,
+`kiss-matcher` (an optional extra).
 
 The classical back-ends are `o3d_geotr.baselines` (Open3D tutorial settings, seeded); the
 learned one is `o3d_geotr.registration_geotransformer`. All return an Open3D
@@ -30,6 +31,8 @@ def backend_settings(backend: str, config: Mapping[str, Any]) -> dict[str, Any]:
                 "confidence": config["ransac_confidence"]}
     if backend == "fgr":
         return {"voxel_size": config["voxel_size"], "seed": config["seed"]}
+    if backend == "kiss-matcher":
+        return {"voxel_size": config["voxel_size"]}
     weights = config["geotransformer_weights"]
     return {"weights": weights, "seed": config["seed"],
             "weights_digest": digest_of(Path(weights) if weights else DEFAULT_WEIGHTS)}
@@ -44,6 +47,12 @@ def geotransformer_model(weights: str) -> Any:
 
 def check_backend(backend: str, config: Mapping[str, Any]) -> None:
     """Fail early (before hours of fragment making) if the back-end cannot run."""
+    if backend == "kiss-matcher":
+        try:
+            import kiss_matcher  # noqa: F401
+        except ImportError:
+            raise ValueError("--backend kiss-matcher needs the KISS-Matcher package: pip install "
+                             "kiss-matcher (or pip install 'o3d_geotr[kiss]')") from None
     if backend == "geotransformer":
         try:
             geotransformer_model(config["geotransformer_weights"])
@@ -67,6 +76,8 @@ def register_global(backend: str, source: o3d.geometry.PointCloud,
     if backend == "fgr":
         return baselines.registration_fgr(source, target, voxel_size=config["voxel_size"],
                                           seed=config["seed"])
+    if backend == "kiss-matcher":
+        return baselines.registration_kiss_matcher(source, target, voxel_size=config["voxel_size"])
     import o3d_geotr
     return o3d_geotr.registration_geotransformer(
         source, target, model=geotransformer_model(config["geotransformer_weights"]),

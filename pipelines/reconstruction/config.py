@@ -11,7 +11,8 @@ import json
 from pathlib import Path
 from typing import Any, Mapping
 
-BACKENDS = ("geotransformer", "fpfh-ransac", "fgr")
+#: kiss-matcher is an optional extra (`pip install kiss-matcher`), checked before a run starts.
+BACKENDS = ("geotransformer", "fpfh-ransac", "fgr", "kiss-matcher")
 # Open3D's own names for its global registration methods.
 BACKEND_ALIASES = {"ransac": "fpfh-ransac"}
 ICP_METHODS = ("color", "point_to_plane", "point_to_point")

@@ -7,6 +7,8 @@ import click
 
 from .config import SynthConfig
 from .generate import MATCH_DIR, LOMATCH_DIR, generate_dataset
+from .noise import SENSORS
+from .real_scans import MIN_OVERLAP, build_asset_scenes
 
 
 @click.command("synth")
@@ -20,11 +22,18 @@ from .generate import MATCH_DIR, LOMATCH_DIR, generate_dataset
               show_default=True, help="Consecutive frames fused into one fragment.")
 @click.option("--noise/--no-noise", default=True, show_default=True,
               help="Sensor-like depth and colour noise (Augmented ICL-NUIM style).")
+@click.option("--sensor", type=click.Choice(SENSORS), default=SynthConfig.sensor, show_default=True,
+              help="Depth noise model: icl-nuim (Augmented ICL-NUIM) or kinect-v1 (Nguyen et "
+                   "al. 2012: measured axial noise, flying pixels, holes).")
+@click.option("--real-assets", type=click.Path(path_type=Path), default=None,
+              help="Instead of procedural scenes, build real training scenes from this assets "
+                   "folder (../shared/assets: TUM RGB-D sequences fused into fragments, real "
+                   "Kinect scans cut into pairs; pipelines/synthetic/real_scans.py).")
 @click.option("--overwrite", is_flag=True, help="Replace the output of an earlier run in OUT.")
 @click.option("--resume", is_flag=True,
               help="Continue an interrupted run in OUT with the same options.")
 def synth(out: Path, scenes: int, seed: int, frames: int, frames_per_fragment: int,
-          noise: bool, overwrite: bool, resume: bool) -> None:
+          noise: bool, sensor: str, real_assets: Path | None, overwrite: bool, resume: bool) -> None:
     """Render procedural indoor scenes as RGB-D sequences and 3DMatch-style fragments into OUT.
 
     Per scene: OUT/<scene>/{color,depth}/NNNNNN.png, camera_intrinsic.json, trajectory.log
@@ -32,9 +41,17 @@ def synth(out: Path, scenes: int, seed: int, frames: int, frames_per_fragment: i
     gt_overlap.log; pairs split into OUT/3DMatch/<scene> (overlap > 30%) and
     OUT/3DLoMatch/<scene> (10-30%).
     """
+    if real_assets is not None:
+        try:
+            counts = build_asset_scenes(real_assets, out, progress=True)
+        except ValueError as error:
+            raise click.UsageError(str(error)) from None
+        for name, pairs in counts.items():
+            click.echo(f"{out / name}: {pairs} pairs above {MIN_OVERLAP:.0%} overlap")
+        return
     try:
         config = SynthConfig(frames=frames, frames_per_fragment=frames_per_fragment,
-                             noise=noise)
+                             noise=noise, sensor=sensor)
         results = generate_dataset(out, scenes=scenes, seed=seed, config=config,
                                    overwrite=overwrite, resume=resume, progress=True)
     except ValueError as error:

@@ -5,6 +5,8 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
+from .noise import SENSORS
+
 #: PrimeSense / ICL-NUIM intrinsics at 640x480; smaller test images scale them.
 BASE_WIDTH, BASE_HEIGHT, BASE_FOCAL = 640, 480, 525.0
 
@@ -16,7 +18,10 @@ class SynthConfig:
     frames:               RGB-D frames per scene, at `fps`.
     frames_per_fragment:  consecutive frames fused into one 3DMatch fragment (3DMatch: 50);
                           the frames after the last full fragment are left out of fragments.
-    noise:                apply the Augmented-ICL-NUIM-like depth noise and colour noise.
+    noise:                apply sensor depth noise and colour noise.
+    sensor:               the depth noise model (`noise.SENSORS`): "icl-nuim" (Augmented
+                          ICL-NUIM's Kinect model) or "kinect-v1" (Nguyen et al. 2012's
+                          measured axial noise, flying pixels, holes).
     width, height:        image size; the intrinsics scale with it (fx = 525 at 640 px).
     depth_min, depth_max: sensor range in metres (noise model only).
     fusion_depth_max:     depth truncation of TSDF fusion, as in Open3D's reconstruction
@@ -31,6 +36,7 @@ class SynthConfig:
     frames: int = 300
     frames_per_fragment: int = 50
     noise: bool = True
+    sensor: str = "icl-nuim"
     width: int = BASE_WIDTH
     height: int = BASE_HEIGHT
     fps: float = 30.0
@@ -52,6 +58,8 @@ class SynthConfig:
                      "fragment_voxel_size", "overlap_radius"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)!r}")
+        if self.sensor not in SENSORS:
+            raise ValueError(f"sensor must be one of {', '.join(SENSORS)}, got {self.sensor!r}")
         if self.frames_per_fragment > self.frames:
             raise ValueError(f"frames_per_fragment ({self.frames_per_fragment}) is larger than "
                              f"frames ({self.frames}): no fragment can be fused; lower "

@@ -70,8 +70,10 @@ class FragmentFusion:
         self.frames += 1
 
     def extract(self, voxel_size: float) -> Fragment:
-        # surfaces seen in 3 frames (or in all of them, for fragments of fewer frames)
-        cloud = self.volume.extract_point_cloud(min(WEIGHT_THRESHOLD, float(self.frames)))
+        # Open3D keeps voxels of weight > threshold (weights count frames): surfaces seen in
+        # more than 3 frames, or in all of them for fragments of up to 3 frames
+        threshold = WEIGHT_THRESHOLD if self.frames > WEIGHT_THRESHOLD else self.frames - 0.5
+        cloud = self.volume.extract_point_cloud(float(threshold))
         return voxelise(cloud.point.positions.numpy(), cloud.point.colors.numpy(),
                         cloud.point.normals.numpy(), voxel_size)
 

@@ -99,7 +99,7 @@ def _render_scene(folder: Path, name: str, seed: int, index: int, config: SynthC
         if config.noise:
             noise_rng = _rng(seed, index, 2, k)
             depth = noisy_depth(frame.depth, frame.incidence, noise_rng, config.depth_min,
-                                config.depth_max)
+                                config.depth_max, config.sensor)
             color = noisy_color(frame.color, noise_rng)
         else:
             depth, color = frame.depth, frame.color
