@@ -10,9 +10,9 @@ import pytest
 from click.testing import CliRunner
 
 from cli import main
+from conftest import require_shared
 from pipelines.evaluation.pairs import (discover_scenes, evaluate_pairs, fragment_path,
                                         rotation_error_degrees, transformation_rmse)
-from pipelines.evaluation.png import encode_png
 from pipelines.evaluation.trajectory import evaluate_trajectory_files, rigid_alignment
 from pipelines.io_formats import FragmentPairs, write_camera_poses_log, write_gt_info, \
     write_gt_log
@@ -75,7 +75,7 @@ def test_ate_cli_writes_plot_and_json(tmp_path):
     assert result.exit_code == 0, result.output
     assert "ATE RMSE 0.0200 m over 4 frames" in result.output
     image = np.asarray(o3d.io.read_image(str(tmp_path / "est_ate.png")))
-    assert image.shape == (360, 640, 3) and (image != 255).any()
+    assert image.shape[:2] == (500, 1200) and (image[..., :3] != 255).any()
     assert json.loads((tmp_path / "ate.json").read_text())["ate_rmse"] == pytest.approx(0.02)
 
 
@@ -86,12 +86,6 @@ def test_ate_cli_bad_file_is_one_line(tmp_path):
                                        str(tmp_path / "gt.log")])
     assert result.exit_code == 2
     assert result.output.strip().count("\n") == 0 and "est.txt:1" in result.output
-
-
-def test_png_encoder_round_trips(tmp_path):
-    image = np.random.default_rng(0).integers(0, 256, size=(7, 5, 3), dtype=np.uint8)
-    (tmp_path / "x.png").write_bytes(encode_png(image))
-    assert np.array_equal(np.asarray(o3d.io.read_image(str(tmp_path / "x.png"))), image)
 
 
 def test_transformation_rmse_by_hand():
@@ -230,3 +224,57 @@ def test_rotated_pair_errors_compose_the_motion_with_the_estimate():
                                                    truth, information, motions), 0, atol=1e-9)
     naive = rotated_pair_errors(lambda s, t: truth, source, target, truth, information, motions)
     assert naive[0] < 1e-12 and (naive[1:] > 0.1).all()
+
+
+def test_ate_cli_and_plot_on_a_real_sequence(tmp_path):
+    """The TUM fr3/cabinet keyframe path (58 real camera poses) against a copy moved rigidly
+    and jittered by 1 cm: the ATE is the jitter, and the plot is drawn."""
+    from scipy.spatial.transform import Rotation
+    rows = np.loadtxt(require_shared("assets", "tum_fr3_cabinet_keyframes", "truth_cam_poses.txt"))
+    truth = []
+    for row in rows:
+        pose = np.eye(4)
+        pose[:3, :3], pose[:3, 3] = Rotation.from_quat(row[4:8]).as_matrix(), row[1:4]
+        truth.append(pose)
+    jitter = np.random.default_rng(0).normal(size=(len(truth), 3))
+    jitter *= 0.01 / np.linalg.norm(jitter, axis=1, keepdims=True)
+    offset = rigid([0.1, -0.2, 0.3], [1.0, 0.5, -2.0])
+    estimated = []
+    for pose, shift in zip(truth, jitter):
+        moved = offset @ pose
+        moved[:3, 3] += offset[:3, :3] @ shift
+        estimated.append(moved)
+    write_camera_poses_log(tmp_path / "gt.log", np.array(truth))
+    write_tum(tmp_path / "est.txt", [k / 30.0 for k in range(len(truth))], estimated)
+    result = CliRunner().invoke(main, ["evaluate", "trajectory", str(tmp_path / "est.txt"),
+                                       str(tmp_path / "gt.log"), "--output", str(tmp_path / "ate.json")])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((tmp_path / "ate.json").read_text())
+    assert summary["frames"] == 58 and 0.008 < summary["ate_rmse"] < 0.0102
+    image = np.asarray(o3d.io.read_image(str(tmp_path / "est_ate.png")))
+    assert image.shape[:2] == (500, 1200) and (image[..., :3] != 255).any()
+
+
+def test_ate_equals_evo_ape_with_alignment(tmp_path):
+    """`evaluate trajectory` gives evo's numbers (`evo_ape tum GT EST --align`: RMSE, mean,
+    median, max of the translation error after a rigid Umeyama alignment)."""
+    pytest.importorskip("evo")
+    from evo.core import metrics, sync
+    from evo.tools import file_interface
+    rng = np.random.default_rng(3)
+    truth = [twist_motion(rng.normal(size=6) * [0.3, 0.3, 0.3, 1, 1, 1]) for _ in range(40)]
+    noisy = [rigid([0.2, 0.1, -0.1], [0.5, 0.0, 1.0]) @ pose @ twist_motion(rng.normal(size=6) * 0.01)
+             for pose in truth]
+    stamps = [k / 30.0 for k in range(len(truth))]
+    write_tum(tmp_path / "gt.txt", stamps, truth)
+    write_tum(tmp_path / "est.txt", stamps, noisy)
+    ours = evaluate_trajectory_files(tmp_path / "est.txt", tmp_path / "gt.txt").summary
+    reference, estimate = sync.associate_trajectories(
+        file_interface.read_tum_trajectory_file(str(tmp_path / "gt.txt")),
+        file_interface.read_tum_trajectory_file(str(tmp_path / "est.txt")), max_diff=0.02)
+    estimate.align(reference, correct_scale=False)
+    ape = metrics.APE(metrics.PoseRelation.translation_part)
+    ape.process_data((reference, estimate))
+    theirs = ape.get_all_statistics()
+    for key, evo_key in (("ate_rmse", "rmse"), ("mean", "mean"), ("median", "median"), ("max", "max")):
+        assert ours[key] == pytest.approx(theirs[evo_key], rel=1e-6, abs=1e-9), key

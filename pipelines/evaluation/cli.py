@@ -4,14 +4,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import click
-import numpy as np
 
 from pipelines.reconstruction.atomic import write_json_atomic
 from pipelines.reconstruction.cli import InputError
 from pipelines.reconstruction.config import BACKENDS, load_config
 
 from .pairs import evaluate_pairs, format_table
-from .png import write_error_plot
+from .plots import write_trajectory_plot
 from .trajectory import evaluate_trajectory_files
 
 
@@ -24,7 +23,8 @@ def evaluate() -> None:
 @click.argument("estimated", type=click.Path(path_type=Path))
 @click.argument("ground_truth", type=click.Path(path_type=Path))
 @click.option("--plot", type=click.Path(path_type=Path),
-              help="PNG of per-frame errors [default: <ESTIMATED stem>_ate.png beside it].")
+              help="PNG of the paths from above and the error over time "
+                   "[default: <ESTIMATED stem>_ate.png beside it].")
 @click.option("--output", type=click.Path(path_type=Path), help="Write the result as JSON.")
 @click.option("--frame-rate", type=float, default=30.0, show_default=True,
               help="Timestamps of .log frames: index / rate.")
@@ -36,8 +36,9 @@ def trajectory_command(estimated: Path, ground_truth: Path, plot: Path | None,
     except ValueError as error:
         raise InputError(str(error)) from None
     plot = plot or estimated.with_name(f"{estimated.stem}_ate.png")
-    frames = np.round(result.timestamps * frame_rate)
-    write_error_plot(plot, frames, result.errors, result.ate_rmse)
+    write_trajectory_plot(plot, result.timestamps, result.aligned_positions,
+                          result.ground_truth_positions, result.errors,
+                          f"{estimated.name} against {ground_truth.name}")
     summary = result.summary
     click.echo(f"ATE RMSE {summary['ate_rmse']:.4f} m over {summary['frames']} frames "
                f"(mean {summary['mean']:.4f}, median {summary['median']:.4f}, "

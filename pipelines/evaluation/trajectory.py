@@ -47,13 +47,16 @@ def associate(estimated: np.ndarray, ground_truth: np.ndarray,
 
 @dataclass
 class TrajectoryError:
-    """ATE result: RMSE, per-frame errors (metres), the matched timestamps and the alignment."""
+    """ATE result: RMSE, per-frame errors (metres), the matched timestamps, the alignment,
+    and the matched positions (estimated after the alignment, and the true ones)."""
 
     ate_rmse: float
     errors: np.ndarray
     timestamps: np.ndarray
     alignment: np.ndarray
     summary: dict = field(default_factory=dict)
+    aligned_positions: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    ground_truth_positions: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
 
 def absolute_trajectory_error(estimated: Sequence[np.ndarray],
@@ -70,7 +73,7 @@ def absolute_trajectory_error(estimated: Sequence[np.ndarray],
                "median": float(np.median(errors)), "max": float(errors.max()),
                "frames": int(len(errors))}
     stamps = np.arange(len(errors), dtype=float) if timestamps is None else timestamps
-    return TrajectoryError(rmse, errors, np.asarray(stamps), alignment, summary)
+    return TrajectoryError(rmse, errors, np.asarray(stamps), alignment, summary, aligned, gt)
 
 
 def evaluate_trajectory_files(estimated: str | Path, ground_truth: str | Path,
