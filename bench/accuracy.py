@@ -5,7 +5,7 @@ Real pairs (the acceptance benchmark), stage by stage:
 
     python bench/accuracy.py --real ../shared/data/real_validation [--weights CHECKPOINT]
         [--orientations 1] [--backends geotransformer,fpfh-ransac,kiss-matcher] [--seeds 3]
-        [--synthetic-pairs 60] [--output result.json] [--markdown]
+        [--rotations K [--max-degrees 30]] [--synthetic-pairs 60] [--output result.json] [--markdown]
 
 prints per pair and per band (3DMatch > 30 % overlap, 3DLoMatch 10-30 %) the paper's stage
 metrics (`pipelines.evaluation.stage_metrics`): patch inlier ratio (PIR, coarse matching),
@@ -13,8 +13,12 @@ inlier ratio (IR, fine matching), feature-matching recall (FMR), RRE / RTE of th
 pairs, registration recall (RR: mean source-point displacement < 0.2 m) and the median
 seconds per pair of GeoTransformer (one network pass unless --orientations), FPFH + RANSAC
 5 cm (each of --seeds seeds; IR of its mutual FPFH matches) and KISS-Matcher 5 cm, all in
-one run. `--synthetic-pairs N` adds N non-consecutive held-out synthetic pairs (band
-"synthetic") from --data, the same metrics beside the real ones.
+one run. The acceptance figures are those of the pairs as given.
+- `--rotations K` adds K copies of each pair with its source turned by up to --max-degrees
+  (more trials of the same geometry, for choosing checkpoints).
+- `--synthetic-pairs N` adds up to N non-consecutive held-out synthetic pairs per band from
+  --data (bands "synthetic 3DMatch" / "synthetic 3DLoMatch"), the same metrics beside the
+  real ones.
 
 Held-out synthetic scenes, registration recall over the 3DMatch protocol:
 
@@ -128,10 +132,13 @@ def real_benchmark(args: argparse.Namespace) -> None:
         raise SystemExit(f"--backends takes a comma-separated subset of {', '.join(REAL_BACKENDS)}, "
                          f"got {args.backends!r}")
     pairs = stage_metrics.read_real_pairs(args.real)
+    if args.rotations:
+        pairs += stage_metrics.rotated_copies(pairs, args.rotations, args.max_degrees or None)
     if args.synthetic_pairs:
         folder = held_out_scenes(args.data, args.scenes, args.seed, args.frames)
-        pairs += stage_metrics.read_fragment_pairs(folder / "3DMatch", "synthetic", folder,
-                                                   args.synthetic_pairs)
+        for band in ("3DMatch", "3DLoMatch"):
+            pairs += stage_metrics.read_fragment_pairs(folder / band, f"synthetic {band}", folder,
+                                                       args.synthetic_pairs)
     model = o3d_geotr.load_model(args.weights) if "geotransformer" in backends else None
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         rows = stage_metrics.evaluate(pairs, model, backends, tuple(range(args.seeds)),
@@ -163,8 +170,13 @@ def main() -> None:
     parser.add_argument("--orientations", type=int, default=1,
                         help="GeoTransformer passes with --real (1: the shipped default)")
     parser.add_argument("--seeds", type=int, default=3, help="FPFH + RANSAC seeds with --real")
+    parser.add_argument("--rotations", type=int, default=0,
+                        help="with --real: also this many copies of each pair, its source turned "
+                             "about its centroid (rows <pair>@k; the band summaries include them)")
+    parser.add_argument("--max-degrees", type=float, default=30.0,
+                        help="largest turn of --rotations (0: uniform over all rotations)")
     parser.add_argument("--synthetic-pairs", type=int, default=0,
-                        help="with --real: also this many held-out synthetic pairs from --data")
+                        help="with --real: also this many held-out synthetic pairs per band from --data")
     parser.add_argument("--output", type=Path, default=None, help="with --real: JSON of every row")
     parser.add_argument("--markdown", action="store_true", help="with --real: a markdown table")
     args = parser.parse_args()

@@ -30,7 +30,7 @@ from .registration.ransac import ransac_correspondences
 
 reg = o3d.pipelines.registration
 
-DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "geotransformer_synth.pth"
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "geotransformer_indoor_5cm.pth"
 ESTIMATIONS = ("lgr", "svd", "ransac")
 MODEL_VOXEL = "auto"      # voxel_size default: the voxel the loaded model was trained at
 MIN_INPUT_POINTS = 16

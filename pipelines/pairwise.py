@@ -69,6 +69,10 @@ def run_backend(backend: str, source, target, model: str | None, config: str, vo
                                                  orientations=orientations)
 
 
+def _echo_warning(message, category, filename, lineno, file=None, line=None) -> None:
+    click.echo(f"warning: {message}", err=True)
+
+
 def result_dict(result, seconds: float, backend: str) -> dict:
     return {"backend": backend, "transformation": np.asarray(result.transformation).tolist(),
             "fitness": float(result.fitness), "inlier_rmse": float(result.inlier_rmse),
@@ -103,16 +107,17 @@ def register_command(source: Path, target: Path, backend: str, model: str | None
     if voxel_size is None:
         voxel_size = "auto" if backend == "geotransformer" else 0.05
     start = time.perf_counter()
-    with warnings.catch_warnings(record=True) as caught:
+    with warnings.catch_warnings():
+        # Notices (wrong units, dropped NaN points) reach stderr when they are raised, before
+        # a long network pass, not after it.
         warnings.simplefilter("always")
+        warnings.showwarning = _echo_warning
         try:
             result = run_backend(backend, source_cloud, target_cloud, model, config, voxel_size,
                                  scale, seed, device, orientations)
         except ValueError as err:
             raise InputFileError(str(err)) from None
     seconds = time.perf_counter() - start
-    for warning in caught:
-        click.echo(f"warning: {warning.message}", err=True)
     summary = result_dict(result, seconds, backend)
     click.echo(np.array2string(np.asarray(result.transformation), precision=6, suppress_small=True))
     click.echo(f"fitness {summary['fitness']:.4f}  inlier_rmse {summary['inlier_rmse']:.4f}  "

@@ -15,6 +15,7 @@ from pipelines.io_formats import read_gt_info
 from conftest import require_shared
 
 MAX_SHIPPED_BYTES = 25 * 10 ** 6
+MIN_ROTATED_REGISTERED = 6      # of 8 random rotations of the demo pair's source
 
 
 def test_bundled_weights_ship_inside_the_package_and_load_by_default():
@@ -22,7 +23,7 @@ def test_bundled_weights_ship_inside_the_package_and_load_by_default():
     assert api.DEFAULT_WEIGHTS.stat().st_size <= MAX_SHIPPED_BYTES
     model = o3d_geotr.load_model()
     assert model.cfg.voxel_size == pytest.approx(0.05)
-    assert model.cfg.lite and model.cfg.orientations == 3
+    assert model.cfg.lite and model.cfg.orientations == 1 and model.cfg.lgr.k == 5
 
 
 def _demo_pair():
@@ -42,14 +43,26 @@ def test_bundled_model_registers_the_real_demo_pair_deterministically():
 
 
 def test_bundled_model_registers_the_real_demo_pair_in_most_orientations():
-    """One orientation of one real pair is a single trial (the backbone is not rotation
-    invariant): the bundled model must also register the pair under random rotations of its
-    source (8 of 8 for the shipped weights with their 3-orientation ensemble, 23 of 24 with
-    bench/real_pair_rotations.py; the same weights in one pass 19 of 24, the weights bundled
-    before session 7 3 of 8 here and 7 of 24)."""
+    """The backbone is not rotation invariant: for sources in arbitrary orientations the
+    orientation ensemble (`orientations=3`) must register the real pair under most random
+    rotations of its source (6 of 8 here; one pass, the default, 3 of 8: MODEL_CARD.md)."""
     src, ref, gt, info = _demo_pair()
     model = o3d_geotr.load_model()
     errors = rotated_pair_errors(
-        lambda s, r: np.asarray(o3d_geotr.registration_geotransformer(s, r, model=model).transformation),
+        lambda s, r: np.asarray(o3d_geotr.registration_geotransformer(
+            s, r, model=model, orientations=3).transformation),
         src, ref, gt, info, motions_about_centroid(src, 8, seed=0)[1:])
-    assert (errors < 0.2).sum() >= 6, errors
+    assert (errors < 0.2).sum() >= MIN_ROTATED_REGISTERED, errors
+
+
+def test_bundled_model_registers_most_real_validation_pairs():
+    """The real 3DMatch validation pairs as given (bench/accuracy.py --real): the bundled
+    one-pass model registers at least 11 of the 12 in the 3DMatch band (the weights bundled
+    before registered 6)."""
+    from pipelines.evaluation import stage_metrics
+    model = o3d_geotr.load_model()
+    pairs = stage_metrics.read_real_pairs(require_shared("data", "real_validation"))
+    registered = [stage_metrics.motion_errors(
+        np.asarray(o3d_geotr.registration_geotransformer(p.source, p.target, model=model).transformation),
+        p.transformation, p.source)["RR"] for p in pairs if p.band == "3DMatch"]
+    assert sum(registered) >= 11, registered

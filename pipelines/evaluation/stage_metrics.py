@@ -189,3 +189,24 @@ def band_table(rows: list[dict]) -> dict[str, dict[str, dict]]:
                  for band in dict.fromkeys(r["band"] for r in mine)}
         table[backend] = {**bands, "all": summarize_rows(mine)}
     return table
+
+
+def rotated_copies(pairs: list[GroundTruthPair], count: int, max_degrees: float | None,
+                   seed: int = 0) -> list[GroundTruthPair]:
+    """`count` copies of each pair with its source turned about its centroid (a random axis,
+    an angle uniform up to `max_degrees`; None: uniform over all rotations), the ground truth
+    composed with the turn: more trials of the same real geometry for a backbone that is not
+    rotation invariant. Named `<pair>@<k>`, same band."""
+    from o3d_geotr.training.augmentation import random_rotation
+    rng = np.random.default_rng(seed)
+    copies = []
+    for pair in pairs:
+        centroid = pair.source.mean(0)
+        for k in range(count):
+            motion = np.eye(4)
+            motion[:3, :3] = random_rotation(rng, max_degrees)
+            motion[:3, 3] = centroid - motion[:3, :3] @ centroid
+            moved = pair.source @ motion[:3, :3].T + motion[:3, 3]
+            copies.append(GroundTruthPair(f"{pair.name}@{k}", pair.band, moved, pair.target,
+                                          pair.transformation @ np.linalg.inv(motion)))
+    return copies
