@@ -38,7 +38,8 @@ def trajectory_command(estimated: Path, ground_truth: Path, plot: Path | None,
     plot = plot or estimated.with_name(f"{estimated.stem}_ate.png")
     write_trajectory_plot(plot, result.timestamps, result.aligned_positions,
                           result.ground_truth_positions, result.errors,
-                          f"{estimated.name} against {ground_truth.name}")
+                          f"{estimated.parent.name}/{estimated.name} against "
+                          f"{ground_truth.parent.name}/{ground_truth.name}")
     summary = result.summary
     click.echo(f"ATE RMSE {summary['ate_rmse']:.4f} m over {summary['frames']} frames "
                f"(mean {summary['mean']:.4f}, median {summary['median']:.4f}, "
