@@ -24,6 +24,7 @@ import open3d as o3d
 import torch
 
 from o3d_geotr import baselines
+from o3d_geotr.training.metrics import pair_metrics
 from o3d_geotr.training.targets import node_correspondences
 
 from pipelines.io_formats import read_gt_log
@@ -87,15 +88,11 @@ def geotransformer_metrics(model, pair: GroundTruthPair, seed: int = 0,
     seconds = time.perf_counter() - start
     out, src_points, _ = model.network_output(pair.source, pair.target, seed=seed)
     truth = torch.from_numpy(pair.transformation).float()
-    corr, _ = node_correspondences(out["ref"], out["src"], truth, model.cfg.matching_radius)
-    overlapping = torch.zeros(len(out["ref"].points_c), len(out["src"].points_c), dtype=torch.bool)
-    overlapping[corr[:, 0], corr[:, 1]] = True
-    pir = float(overlapping[out["ref_node_corr_indices"], out["src_node_corr_indices"]].float().mean())
-    ir = inlier_ratio(out["src_corr_points"].double().numpy(), out["ref_corr_points"].double().numpy(),
-                      pair.transformation)
+    corr = node_correspondences(out["ref"], out["src"], truth, model.cfg.matching_radius)
+    stages = pair_metrics(out, truth, corr, torch.from_numpy(src_points))   # the trainer's PIR, IR
     errors = motion_errors(np.asarray(result.transformation), pair.transformation, pair.source)
-    return {"PIR": pir, "IR": ir, **errors, "seconds": seconds,
-            "superpoint_pairs_overlapping": int(len(corr)),
+    return {"PIR": stages["PIR"], "IR": stages["IR"], **errors, "seconds": seconds,
+            "superpoint_pairs_overlapping": int(len(corr[0])),
             "correspondences": int(len(out["src_corr_points"]))}
 
 
@@ -129,7 +126,8 @@ def classical_metrics(backend: str, pair: GroundTruthPair, seed: int = 0,
 def summarize_rows(rows: list[dict]) -> dict:
     """Means over runs (pair x seed): PIR and IR where present, FMR, RR, RRE / RTE over the
     registered runs; the median seconds per run; the pair and run counts."""
-    summary = {"pairs": len({r["pair"] for r in rows}), "runs": len(rows), "RR": float(np.mean([r["RR"] for r in rows])) if rows else float("nan"),
+    summary = {"pairs": len({r["pair"] for r in rows}), "runs": len(rows),
+               "RR": float(np.mean([r["RR"] for r in rows])) if rows else float("nan"),
                "seconds": float(np.median([r["seconds"] for r in rows])) if rows else float("nan")}
     for key in ("PIR", "IR"):
         if rows and key in rows[0]:
@@ -140,7 +138,6 @@ def summarize_rows(rows: list[dict]) -> dict:
     for key in ("RRE", "RTE"):
         summary[key] = float(np.mean([r[key] for r in registered])) if registered else float("nan")
     return summary
-
 
 
 def read_fragment_pairs(dataset: Path, band: str, fragments_root: Path | None = None,
@@ -154,9 +151,14 @@ def read_fragment_pairs(dataset: Path, band: str, fragments_root: Path | None = 
                 chosen.append((scene, i, j, motion))
     if limit is not None and len(chosen) > limit:
         chosen = [chosen[k] for k in np.linspace(0, len(chosen) - 1, limit).round().astype(int)]
-    return [GroundTruthPair(f"{scene_name(scene)}_{i}-{j}", band,
-                            np.asarray(read_fragment(fragment_path(scene, j, fragments_root)).points),
-                            np.asarray(read_fragment(fragment_path(scene, i, fragments_root)).points),
+    clouds: dict[tuple[Path, int], np.ndarray] = {}     # each fragment read once
+
+    def points(scene: Path, index: int) -> np.ndarray:
+        if (scene, index) not in clouds:
+            clouds[(scene, index)] = np.asarray(
+                read_fragment(fragment_path(scene, index, fragments_root)).points)
+        return clouds[(scene, index)]
+    return [GroundTruthPair(f"{scene_name(scene)}_{i}-{j}", band, points(scene, j), points(scene, i),
                             motion) for scene, i, j, motion in chosen]
 
 

@@ -154,7 +154,7 @@ def write_scene(folder: Path, fragments: list[Fragment], poses: list[np.ndarray]
     folder.mkdir(parents=True, exist_ok=True)
     for index, fragment in enumerate(fragments):
         write_fragment(folder / f"cloud_bin_{index}.ply", fragment)
-    clouds = [_legacy(f) for f in fragments]
+    clouds = [_legacy(f) for f in fragments] if refine_pairs else []
     transforms, infos, overlaps = {}, {}, {}
     for (i, j), truth in pair_ground_truth(fragments, poses, OVERLAP_RADIUS).items():
         if refine_pairs and truth.overlap > MIN_OVERLAP:
@@ -182,7 +182,8 @@ def scan_slabs(points: np.ndarray, rng: np.random.Generator, pairs: int
     """`pairs` overlapping slab pairs of one scan and each slab's slab-to-scan pose. Along a
     random horizontal direction the first slab keeps the lower share (55-80 %), the second
     the upper; each is voxelised on a grid of its own (random offset) and moved into a frame
-    of its own by a random rigid motion."""
+    of its own by a random rigid motion. Scans carry no normals, so the slabs' normals are
+    a placeholder (+z); training reads the points only."""
     fragments, poses = [], []
     for _ in range(pairs):
         angle, keep = rng.uniform(0, 2 * np.pi), rng.uniform(0.55, 0.8)
@@ -236,12 +237,17 @@ def build_asset_scenes(assets: str | Path, out: str | Path, progress: bool = Fal
     if not (assets / "tum_fr1_rpy").is_dir() or not (assets / "pcl_real_scans").is_dir():
         raise ValueError(f"{assets} is not the assets folder (expected tum_fr1_rpy/, "
                          "tum_fr3_cabinet_keyframes/ and pcl_real_scans/ in it, as in ../shared/assets)")
-    jobs = [(seq.name, lambda seq=seq: build_tum_scene(seq, out)) for seq in asset_sequences(assets)]
-    jobs += [(name, lambda name=name, index=index, scan=scan: build_scan_scene(
-        name, assets / "pcl_real_scans" / scan, out, SLAB_PAIRS_PER_SCAN, index))
-        for index, (name, scan) in enumerate(PCL_SCANS.items())]
-    counts = {}
-    for name, job in tqdm(jobs, desc="real scenes", unit="scene", disable=None if progress else True):
-        gt_log = out / name / "gt.log"
-        counts[name] = len(read_gt_log(gt_log).matrices) if gt_log.is_file() else job()
+    sequences = asset_sequences(assets)
+    counts: dict[str, int] = {}
+    with tqdm(total=len(sequences) + len(PCL_SCANS), desc="real scenes", unit="scene",
+              disable=None if progress else True) as bar:
+        def build(name: str, make, *args) -> None:
+            gt_log = out / name / "gt.log"
+            counts[name] = len(read_gt_log(gt_log).matrices) if gt_log.is_file() else make(*args)
+            bar.update()
+        for sequence in sequences:
+            build(sequence.name, build_tum_scene, sequence, out)
+        for index, (name, scan) in enumerate(PCL_SCANS.items()):
+            build(name, build_scan_scene, name, assets / "pcl_real_scans" / scan, out,
+                  SLAB_PAIRS_PER_SCAN, index)
     return counts
