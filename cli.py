@@ -7,7 +7,7 @@ from pipelines.evaluation.cli import evaluate
 from pipelines.pairwise import register_command
 from pipelines.reconstruction.cli import reconstruct_command
 from pipelines.synthetic.cli import synth
-from o3d_geotr.training.cli import export_command, train_command
+from pipelines.training.cli import export_command, train_command
 
 
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})

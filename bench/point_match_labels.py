@@ -23,10 +23,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from o3d_geotr.api import load_model  # noqa: E402
-from o3d_geotr.training.augmentation import AugmentConfig  # noqa: E402
-from o3d_geotr.training.datasets import PairDataset, open_pairs, select_overlap  # noqa: E402
-from o3d_geotr.training.losses import point_matching_labels  # noqa: E402
-from o3d_geotr.training.objective import sampled_targets  # noqa: E402
+from pipelines.training.augmentation import AugmentConfig  # noqa: E402
+from pipelines.training.datasets import PairDataset, open_pairs, select_overlap  # noqa: E402
+from pipelines.training.losses import point_matching_labels  # noqa: E402
+from pipelines.training.objective import sampled_targets  # noqa: E402
 
 
 def matched_fractions(model, pair, radii: list[float], rng: np.random.Generator) -> list[float]:

@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from o3d_geotr.training.datasets import PairDataset, PairRecord
-from o3d_geotr.training.run_config import TrainConfig, resolve_config
-from o3d_geotr.training.trainer import Trainer
+from pipelines.training.datasets import PairDataset, PairRecord
+from pipelines.training.run_config import TrainConfig, resolve_config
+from pipelines.training.trainer import Trainer
 
 DEMO = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "demo_pair"
 NARROW = {"base": "3dmatch-lite", "name": "3dmatch-lite-narrow", "init_dim": 32,

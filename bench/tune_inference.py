@@ -48,7 +48,7 @@ def main() -> None:
     args = parser.parse_args()
     import open3d as o3d
     from accuracy import PAIR_CONFIG
-    from o3d_geotr.training.export import inference_weights, read_run_checkpoint, with_inference_settings
+    from pipelines.training.export import inference_weights, read_run_checkpoint, with_inference_settings
     checkpoint = read_run_checkpoint(args.run)
     weights = checkpoint if "provenance" in checkpoint else inference_weights(checkpoint)
     settings = [json.loads(s) for s in args.setting] if args.setting else GRID

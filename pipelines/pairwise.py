@@ -15,8 +15,7 @@ import click
 import numpy as np
 import open3d as o3d
 
-from pipelines.io_formats import atomic_write_text
-from pipelines.reconstruction.atomic import write_with_open3d
+from pipelines.atomic import atomic_write_text, write_with_open3d
 from pipelines.reconstruction.config import BACKENDS
 
 OPEN3D_CLOUD_SUFFIXES = {".ply", ".pcd", ".xyz", ".xyzn", ".xyzrgb", ".pts"}

@@ -271,7 +271,7 @@ def test_geotransformer_cache_key_follows_the_weight_file(tmp_path):
     """Pair results are cached per weight file content: re-exported weights (other inference
     settings) or an updated bundled file give new keys, the same bytes the same key."""
     from o3d_geotr.api import DEFAULT_WEIGHTS
-    from o3d_geotr.training.export import export_weights
+    from pipelines.training.export import export_weights
     from pipelines.reconstruction.backends import backend_settings
     from pipelines.reconstruction.config import load_config
     config = load_config(None, {})

@@ -7,7 +7,8 @@ import numpy as np
 import open3d as o3d
 import pytest
 
-from pipelines.io_formats import (FragmentPairs, atomic_path, read_camera_poses_log,
+from pipelines.atomic import atomic_path, atomic_write_text
+from pipelines.io_formats import (FragmentPairs, read_camera_poses_log,
                                   read_gt_info, read_gt_log, read_overlap_log,
                                   read_trajectory_log, write_camera_intrinsic_json,
                                   write_camera_poses_log, write_gt_info, write_gt_log,
@@ -162,7 +163,6 @@ def test_atomic_path_keeps_the_old_file_on_error(tmp_path):
 
 def test_atomic_writes_get_the_usual_file_mode(tmp_path):
     import os
-    from pipelines.io_formats import atomic_write_text
     atomic_write_text(tmp_path / "out.txt", "x")
     mask = os.umask(0)
     os.umask(mask)

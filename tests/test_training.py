@@ -26,15 +26,15 @@ from cli import main
 from conftest import require_shared
 from o3d_geotr import load_model
 from o3d_geotr.config import get_config
-from o3d_geotr.training.augmentation import AugmentConfig, augment_pair
-from o3d_geotr.training.averaging import WeightAverage
-from o3d_geotr.training.datasets import (PairDataset, PairRecord, fragment_folder_pairs, predator_pairs,
+from pipelines.training.augmentation import AugmentConfig, augment_pair
+from pipelines.training.averaging import WeightAverage
+from pipelines.training.datasets import (PairDataset, PairRecord, fragment_folder_pairs, predator_pairs,
                                          read_points, select_overlap, split_scenes)
-from o3d_geotr.training.losses import (LossConfig, coarse_matching_loss, point_matching_labels,
+from pipelines.training.losses import (LossConfig, coarse_matching_loss, point_matching_labels,
                                        point_matching_loss)
-from o3d_geotr.training.run_config import TrainConfig, resolve_config
-from o3d_geotr.training.targets import sample_node_targets
-from o3d_geotr.training.trainer import Trainer
+from pipelines.training.run_config import TrainConfig, resolve_config
+from pipelines.training.targets import sample_node_targets
+from pipelines.training.trainer import Trainer
 from pipelines.io_formats import read_gt_log
 from pipelines.synthetic import SynthConfig, generate_dataset
 

@@ -14,9 +14,9 @@ import torch
 
 from conftest import GOLDEN
 from test_golden import PAIRS, reference_order_pyramid
-from o3d_geotr.training.metrics import pair_metrics
-from o3d_geotr.training.objective import inference_losses
-from o3d_geotr.training.targets import node_correspondences
+from pipelines.training.metrics import pair_metrics
+from pipelines.training.objective import inference_losses
+from pipelines.training.targets import node_correspondences
 
 LOSS_RTOL = 1e-4
 

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from pipelines.reconstruction.atomic import write_json_atomic
+from pipelines.atomic import write_json_atomic
 from pipelines.reconstruction.cli import InputError
 from pipelines.reconstruction.config import BACKENDS, load_config
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import matplotlib
 import numpy as np
 
-from pipelines.io_formats import atomic_path
+from pipelines.atomic import atomic_path
 
 matplotlib.use("Agg")
 from matplotlib import pyplot  # noqa: E402  (after choosing the off-screen back-end)

@@ -24,8 +24,8 @@ import open3d as o3d
 import torch
 
 from o3d_geotr import baselines
-from o3d_geotr.training.metrics import pair_metrics
-from o3d_geotr.training.targets import node_correspondences
+from pipelines.training.metrics import pair_metrics
+from pipelines.training.targets import node_correspondences
 
 from pipelines.io_formats import read_gt_log
 from pipelines.reconstruction.inputs import read_fragment
@@ -199,7 +199,7 @@ def rotated_copies(pairs: list[GroundTruthPair], count: int, max_degrees: float 
     an angle uniform up to `max_degrees`; None: uniform over all rotations), the ground truth
     composed with the turn: more trials of the same real geometry for a backbone that is not
     rotation invariant. Named `<pair>@<k>`, same band."""
-    from o3d_geotr.training.augmentation import random_rotation
+    from pipelines.training.augmentation import random_rotation
     rng = np.random.default_rng(seed)
     copies = []
     for pair in pairs:

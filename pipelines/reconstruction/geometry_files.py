@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from .atomic import write_with_open3d
+from ..atomic import write_with_open3d
 
 
 def _lexicographic_order(points: np.ndarray) -> np.ndarray:

@@ -12,7 +12,7 @@ import numpy as np
 import open3d as o3d
 import pygltflib
 
-from .atomic import write_bytes_atomic
+from ..atomic import write_bytes_atomic
 
 # Rotation by 180 degrees about x: camera y-down / z-forward -> glTF y-up / z-backward.
 CAMERA_TO_GLTF = [1.0, 0, 0, 0, 0, -1.0, 0, 0, 0, 0, -1.0, 0, 0, 0, 0, 1.0]

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from .atomic import write_json_atomic
+from ..atomic import write_json_atomic
 
 # Bumped when what a record holds or how it is computed changes; old records are then unused.
 CACHE_VERSION = 2

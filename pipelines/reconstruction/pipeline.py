@@ -23,7 +23,7 @@ import numpy as np
 import open3d as o3d
 from tqdm import tqdm
 
-from .atomic import write_json_atomic
+from ..atomic import write_json_atomic
 from .backends import check_backend
 from .config import read_config_file, unused_open3d_keys, validate_config
 from .fragments import (FRAGMENT_POINT_CLOUD, FRAGMENT_POSE_GRAPH_OPTIMIZED,

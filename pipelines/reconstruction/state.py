@@ -12,7 +12,7 @@ import json
 from pathlib import Path
 from typing import Any, Mapping, Sequence
 
-from .atomic import write_json_atomic
+from ..atomic import write_json_atomic
 
 STATE_FOLDER = ".state"
 

@@ -12,7 +12,8 @@ from typing import Sequence
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipelines.io_formats import atomic_write_text, read_trajectory_log
+from pipelines.atomic import atomic_write_text
+from pipelines.io_formats import read_trajectory_log
 
 
 def write_tum(path: str | Path, timestamps: Sequence[float],

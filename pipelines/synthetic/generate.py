@@ -31,8 +31,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from ..io_formats import (FragmentPairs, atomic_write_text, read_gt_info, read_gt_log,
-                          read_overlap_log, write_camera_intrinsic_json, write_camera_poses_log)
+from ..atomic import atomic_write_text
+from ..io_formats import (FragmentPairs, read_gt_info, read_gt_log, read_overlap_log,
+                          write_camera_intrinsic_json, write_camera_poses_log)
 from .config import SynthConfig
 from .fragments import FragmentFusion, pair_ground_truth
 from .noise import noisy_color, noisy_depth

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from ..io_formats import (FragmentPairs, atomic_path, write_gt_info, write_gt_log,
-                          write_overlap_log)
+from ..atomic import atomic_path
+from ..io_formats import FragmentPairs, write_gt_info, write_gt_log, write_overlap_log
 from .fragments import Fragment
 from .primitives import TriangleSoup
 

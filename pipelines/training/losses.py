@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import torch
 from torch.nn import functional as F
 
-from ..nn.embedding import pairwise_sq_distances
-from ..registration.procrustes import apply_transform
+from o3d_geotr.nn.embedding import pairwise_sq_distances
+from o3d_geotr.registration.procrustes import apply_transform
 
 
 @dataclass(frozen=True)

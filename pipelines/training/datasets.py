@@ -25,7 +25,7 @@ from pipelines.evaluation.pairs import discover_scenes, fragment_path, scene_nam
 from pipelines.io_formats import read_gt_log, read_overlap_log
 from pipelines.reconstruction.inputs import read_fragment
 
-from ..inputs import voxel_downsample
+from o3d_geotr.inputs import voxel_downsample
 from .augmentation import AugmentConfig, augment_pair, limit_points
 
 METADATA_KEYS = ("pcd0", "pcd1", "rotation", "translation", "scene_name")

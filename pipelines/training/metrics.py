@@ -13,7 +13,7 @@ from collections.abc import Sequence
 import numpy as np
 import torch
 
-from ..registration.procrustes import apply_transform
+from o3d_geotr.registration.procrustes import apply_transform
 
 INLIER_RADIUS = 0.1      # tau_1, metres
 FMR_INLIER_RATIO = 0.05  # tau_2

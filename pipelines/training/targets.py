@@ -8,10 +8,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ..model import Patches
-from ..nn.embedding import pairwise_sq_distances
-from ..nn.kpconv import gather_rows
-from ..registration.procrustes import apply_transform
+from o3d_geotr.model import Patches
+from o3d_geotr.nn.embedding import pairwise_sq_distances
+from o3d_geotr.nn.kpconv import gather_rows
+from o3d_geotr.registration.procrustes import apply_transform
 
 #: Patch pairs with overlap above this are point-matching targets (reference: 0.1).
 TARGET_OVERLAP = 0.1

@@ -8,7 +8,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
-from ..config import GeoTransformerConfig, config_from_dict, get_config
+from o3d_geotr.config import GeoTransformerConfig, config_from_dict, get_config
 from .augmentation import AugmentConfig
 from .losses import LossConfig
 

@@ -20,13 +20,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from pipelines.io_formats import atomic_write_text
+from pipelines.atomic import atomic_write_text
 
-from ..allocator import tune_malloc
-from ..checkpoint import check_state_dict
-from ..config import GeoTransformerConfig, config_from_dict
-from ..model import GeoTransformer
-from ..ops.pyramid import calibrate_neighbor_limits
+from o3d_geotr.allocator import tune_malloc
+from o3d_geotr.checkpoint import check_state_dict
+from o3d_geotr.config import GeoTransformerConfig, config_from_dict
+from o3d_geotr.model import GeoTransformer
+from o3d_geotr.ops.pyramid import calibrate_neighbor_limits
 from .averaging import WeightAverage
 from .datasets import PairDataset, RegistrationPair
 from .metrics import pair_metrics, summarize

@@ -11,8 +11,8 @@ import torch
 
 from pipelines.synthetic import SynthConfig, generate_dataset
 
-from ..checkpoint import read_checkpoint
-from ..config import config_from_dict
+from o3d_geotr.checkpoint import read_checkpoint
+from o3d_geotr.config import config_from_dict
 from .datasets import PairDataset, open_pairs, select_overlap, split_scenes
 from .run_config import TrainConfig, resolve_config, train_config_from_dict
 from .export import export_weights

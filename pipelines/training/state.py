@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipelines.io_formats import atomic_path
+from pipelines.atomic import atomic_path
 
 CHECKPOINT = "checkpoint.pth"
 

@@ -12,10 +12,10 @@ from pathlib import Path
 
 import torch
 
-from pipelines.io_formats import atomic_path
+from pipelines.atomic import atomic_path
 
-from ..checkpoint import read_checkpoint
-from ..config import config_from_dict
+from o3d_geotr.checkpoint import read_checkpoint
+from o3d_geotr.config import config_from_dict
 from .state import CHECKPOINT
 
 PROVENANCE_KEYS = ("step", "training")

@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..model import GeoTransformer
-from ..ops.pyramid import PointPyramid
+from o3d_geotr.model import GeoTransformer
+from o3d_geotr.ops.pyramid import PointPyramid
 from .losses import LossConfig, coarse_matching_loss, point_matching_labels, point_matching_loss
 from .targets import NUM_TARGETS, node_correspondences, sample_node_targets
 
