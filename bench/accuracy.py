@@ -47,6 +47,7 @@ import open3d as o3d
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+from pipelines.reconstruction.config import ReconstructionConfig  # noqa: E402
 SHARED = ROOT.parent / "shared"
 BACKENDS = ("geotransformer", "fpfh-ransac")
 LABELS = {"geotransformer": "GeoTransformer", "fpfh-ransac": "FPFH+RANSAC 5 cm"}
@@ -61,7 +62,7 @@ def held_out_scenes(folder: Path, scenes: int, seed: int, frames: int) -> Path:
     return folder
 
 
-def band_recall(folder: Path, band: str, config: dict,
+def band_recall(folder: Path, band: str, config: ReconstructionConfig,
                 backends: tuple[str, ...] = BACKENDS) -> dict[str, tuple[int, float, float]]:
     """(recall pairs, registration recall, seconds per pair) of each back-end over all scenes
     of a band."""
@@ -190,7 +191,7 @@ def main() -> None:
     if unknown or not backends:
         parser.error(f"--backends takes a comma-separated subset of {', '.join(BACKENDS)}, "
                      f"got {args.backends!r}")
-    config = {**PAIR_CONFIG, "geotransformer_weights": args.weights or ""}
+    config = ReconstructionConfig.from_open3d({**PAIR_CONFIG, "geotransformer_weights": args.weights or ""})
     folder = held_out_scenes(args.data, args.scenes, args.seed, args.frames)
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         for band in ("3DMatch", "3DLoMatch"):

@@ -1,4 +1,4 @@
-"""Stage 1 per fragment against Open3D's reconstruction system, same frames, same process.
+"""The "fragments" stage against Open3D's reconstruction system: same frames, same process.
 
 Open3D's `make_fragments.py` (without OpenCV) runs hybrid RGB-D odometry from the identity
 for every consecutive pair and every pair of keyframes, optimises the fragment pose graph
@@ -30,7 +30,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipelines.evaluation.trajectory import absolute_trajectory_error  # noqa: E402
 from pipelines.io_formats import read_camera_poses_log  # noqa: E402
-from pipelines.reconstruction.config import load_config  # noqa: E402
+from pipelines.reconstruction.config import ReconstructionConfig, load_config  # noqa: E402
 from pipelines.reconstruction.demo import demo_sequence  # noqa: E402
 from pipelines.reconstruction.fragments import (fragment_frame_ranges,  # noqa: E402
                                                 integrate_frames, make_fragment,
@@ -44,7 +44,7 @@ from pipelines.reconstruction.tsdf import TSDFVolume  # noqa: E402
 reg = o3d.pipelines.registration
 
 
-def open3d_fragment(sequence: RGBDSequence, frames: range, config: dict) -> tuple[
+def open3d_fragment(sequence: RGBDSequence, frames: range, config: ReconstructionConfig) -> tuple[
         list[np.ndarray], int]:
     """Open3D's make_fragments procedure for one fragment: camera-to-fragment poses and the
     number of odometry calls."""
@@ -53,7 +53,7 @@ def open3d_fragment(sequence: RGBDSequence, frames: range, config: dict) -> tupl
     world_to_camera = np.identity(4)
     images = {frame: read_rgbd_image(sequence, frame) for frame in frames}
     calls = 0
-    step = config["n_keyframes_per_n_frame"]
+    step = config.fragments.n_keyframes_per_n_frame
     for s in frames:
         for t in range(s + 1, frames.stop):
             if t != s + 1 and not (s % step == 0 and t % step == 0):
@@ -70,9 +70,9 @@ def open3d_fragment(sequence: RGBDSequence, frames: range, config: dict) -> tupl
             elif success:
                 graph.edges.append(reg.PoseGraphEdge(local_s, local_t, transformation,
                                                      information, uncertain=True))
-    optimized = optimize_pose_graph(graph, config["depth_diff_max"],
-                                    config["preference_loop_closure_odometry"],
-                                    config["edge_prune_threshold"])
+    optimized = optimize_pose_graph(graph, config.odometry.depth_diff_max,
+                                    config.fragments.preference_loop_closure_odometry,
+                                    config.optimization.edge_prune_threshold)
     poses = [np.asarray(node.pose) for node in optimized.nodes]
     volume = TSDFVolume(config, sequence)
     integrate_frames(sequence, frames, poses, config, volume)
@@ -80,7 +80,7 @@ def open3d_fragment(sequence: RGBDSequence, frames: range, config: dict) -> tupl
     return poses, calls
 
 
-def ours(sequence: RGBDSequence, fragment_id: int, frames: range, config: dict,
+def ours(sequence: RGBDSequence, fragment_id: int, frames: range, config: ReconstructionConfig,
          out: Path) -> tuple[list[np.ndarray], int]:
     """`make_fragment`: camera-to-fragment poses and the number of RGB-D odometry calls."""
     calls = []

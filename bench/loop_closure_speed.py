@@ -1,7 +1,7 @@
 """Loop-closure registration time of the multiway pipeline's back-ends, on the same pairs.
 
-Stage 2 registers every non-consecutive fragment pair globally, so its time grows with the
-square of the fragment count. On a folder of fragment clouds (`fragment_*.ply`, e.g. a run's
+The "registration" stage registers every non-consecutive fragment pair globally, so its time
+grows with the square of the fragment count. On a folder of fragment clouds (`fragment_*.ply`, e.g. a run's
 `fragments/`), the first --pairs such pairs are registered with the pipeline's own
 `register_global` by GeoTransformer with its inference fast paths (compacted optimal
 transport, inlier counts by one matrix product), by GeoTransformer without them (padded
@@ -27,7 +27,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from o3d_geotr.registration import lgr  # noqa: E402
 from pipelines.reconstruction.backends import geotransformer_model, register_global  # noqa: E402
-from pipelines.reconstruction.config import validate_config  # noqa: E402
+from pipelines.reconstruction.config import ReconstructionConfig  # noqa: E402
 from pipelines.reconstruction.odometry import transform_deviation  # noqa: E402
 
 MODES = ("geotransformer", "geotransformer, no fast paths", "fpfh-ransac")
@@ -41,7 +41,7 @@ def set_fast_paths(on: bool) -> None:
 
 
 def register(mode: str, source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
-             config: dict) -> tuple[float, np.ndarray]:
+             config: ReconstructionConfig) -> tuple[float, np.ndarray]:
     """Seconds and transformation of one registration in `mode`."""
     set_fast_paths(mode == "geotransformer")
     backend = "fpfh-ransac" if mode == "fpfh-ransac" else "geotransformer"
@@ -61,7 +61,7 @@ def main() -> None:
     pairs = pairs[:args.pairs]
     if not pairs:
         sys.exit(f"{args.fragments}: needs at least 3 fragment_NNN.ply files")
-    config = validate_config({})
+    config = ReconstructionConfig()
     geotransformer_model("")            # loaded before timing
     clouds = {i: o3d.io.read_point_cloud(str(paths[i])) for pair in pairs for i in pair}
     print(f"{len(pairs)} loop-closure pairs of {args.fragments}, median of {args.repeats}\n")

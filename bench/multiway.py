@@ -3,7 +3,7 @@
 On held-out synthetic sequences (generated here with `pipelines.synthetic`, seeds from
 --seed on, which training data must not use) or on given RGB-D folders (--input, each with
 a ground-truth trajectory, default `trajectory.log`), every back-end runs the same pipeline
-in the same process; stage 1 (fragments) is made once per sequence and shared, so the
+in the same process; the "fragments" stage is made once per sequence and shared, so the
 back-ends see identical fragments. Prints ATE (m) per sequence and back-end, wall time per
 stage (median of --repeats runs), loop closures kept / rejected / pruned, how many of the
 loop closures that survived the first optimisation are wrong against the ground truth
@@ -19,6 +19,9 @@ use a new --work for fresh timings.
     python bench/multiway.py --sequences 3 --frames 1000 --markdown
     python bench/multiway.py --input ../shared/data/rgbd_frames --gt odometry.log \
         --config '{"n_frames_per_fragment": 2}' --backends fpfh-ransac fgr
+
+`--unordered` benchmarks unordered fragment sets instead (no odometry; synthetic and real
+fragments, each in its own frame): bench/multiway_unordered.py.
 """
 from __future__ import annotations
 
@@ -32,7 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
 from pipelines import reconstruct  # noqa: E402
 from pipelines.evaluation import evaluate_trajectory_files  # noqa: E402
@@ -66,7 +70,7 @@ def make_sequences(work: Path, count: int, frames: int, seed: int,
 
 
 def share_fragments(done: Path, fresh: Path) -> None:
-    """Give `fresh` the finished stage 1 of `done`, so it resumes after fragments."""
+    """Give `fresh` the finished "fragments" stage of `done`, so it resumes after fragments."""
     fresh.mkdir(parents=True, exist_ok=True)
     shutil.copytree(done / "fragments", fresh / "fragments", dirs_exist_ok=True)
     (fresh / STATE_FOLDER).mkdir(exist_ok=True)
@@ -117,7 +121,7 @@ def run_backend(sequence: Path, gt: Path, backend: str, config: dict, work: Path
                 repeats: int) -> dict:
     """Reconstruct `sequence` `repeats` times with `backend`; ATE and median stage times."""
     fragments_done = work / "runs" / sequence.name / "fragments_only"
-    timings: dict[str, list[float]] = {stage: [] for stage in STAGES}
+    timings: dict[str, list[float]] = {}    # each stage of the report; the markdown shows STAGES
     report: dict = {}
     for repeat in range(repeats):
         out = work / "runs" / sequence.name / f"{backend}_{repeat}"
@@ -130,7 +134,7 @@ def run_backend(sequence: Path, gt: Path, backend: str, config: dict, work: Path
         if not fragments_done.exists() and "fragments" in report["stages"]:
             share_fragments(out, fragments_done)
         for stage, values in report["stages"].items():
-            timings[stage].append(values["seconds"])
+            timings.setdefault(stage, []).append(values["seconds"])
         timings.setdefault("wall", []).append(wall)
     ate = evaluate_trajectory_files(out / "scene" / "trajectory.log", gt,
                                     config.get("frame_rate", 30.0))
@@ -198,6 +202,15 @@ def verdicts(results: dict) -> list[str]:
     return lines
 
 
+def backend_unavailable(backend: str, config: dict) -> str | None:
+    """Why `backend` cannot run here with `config` (its error's first clause), or None."""
+    try:
+        check_backend(backend, load_config(None, {**config, "global_registration": backend}))
+    except (ValueError, OSError, ImportError) as error:
+        return str(error).split(":")[0]
+    return None
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--input", nargs="*", type=Path, default=[],
@@ -205,7 +218,8 @@ def main() -> None:
     parser.add_argument("--gt", default="trajectory.log",
                         help="ground-truth trajectory file name inside each sequence")
     parser.add_argument("--sequences", type=int, default=3)
-    parser.add_argument("--frames", type=int, default=1000)
+    parser.add_argument("--frames", type=int, default=None,
+                        help="frames per synthetic sequence (default 1000; --unordered: 500)")
     parser.add_argument("--seed", type=int, default=1000, help="held-out synthetic seed")
     parser.add_argument("--backends", nargs="+", default=list(BACKENDS), choices=BACKENDS)
     parser.add_argument("--weights", default="", help="GeoTransformer weights")
@@ -216,21 +230,29 @@ def main() -> None:
                         help="sequences and run folders (reused: runs resume)")
     parser.add_argument("--markdown", action="store_true")
     parser.add_argument("--output", type=Path, help="write all results as JSON")
+    parser.add_argument("--unordered", action="store_true",
+                        help="unordered fragment sets instead: --sequences synthetic scenes "
+                             "(two sets each) and the real set from --real")
+    parser.add_argument("--real", type=Path,
+                        default=ROOT.parent / "shared" / "data" / "real_validation",
+                        help="with --unordered: real_validation pairs (left out if absent)")
     args = parser.parse_args()
     config = {"n_frames_per_fragment": 100, **json.loads(args.config),
               "geotransformer_weights": args.weights}
     load_config(None, config)
-    sequences = args.input or make_sequences(args.work, args.sequences, args.frames, args.seed,
-                                             config["n_frames_per_fragment"])
+    if args.unordered:
+        from multiway_unordered import benchmark_unordered
+        benchmark_unordered(args, config)
+        return
+    sequences = args.input or make_sequences(args.work, args.sequences, args.frames or 1000,
+                                             args.seed, config["n_frames_per_fragment"])
     results: dict = {}
     for sequence in sequences:
         rows = results.setdefault(sequence.name, {})
         for backend in args.backends:
-            try:
-                check_backend(backend, load_config(None, {**config,
-                                                          "global_registration": backend}))
-            except (ValueError, OSError, ImportError) as error:
-                rows[backend] = {"unavailable": str(error).split(":")[0]}
+            reason = backend_unavailable(backend, config)
+            if reason is not None:
+                rows[backend] = {"unavailable": reason}
                 continue
             rows[backend] = run_backend(sequence, sequence / args.gt, backend, config,
                                         args.work, args.repeats)

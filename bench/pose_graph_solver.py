@@ -1,6 +1,6 @@
 """Sparse frame-level pose-graph solver vs Open3D's dense Levenberg-Marquardt, same graphs.
 
-Graphs shaped like stage 4c's (`frame_graph.py`): fragments of 100 frames, each a chain
+Graphs shaped like the "frames" stage's (`frame_level/`): fragments of 100 frames, each a chain
 with keyframe loop closures (every 5th frame, 70 % of keyframe pairs), two edges from
 each fragment to random others between random frames, and the link between consecutive
 fragments; edges 1 cm / 10 mrad off, nodes started 2 cm / 20 mrad off. Or a stored graph
@@ -40,7 +40,7 @@ KEYFRAME = 5
 
 
 def frame_like_graph(frames: int, seed: int = 0) -> reg.PoseGraph:
-    """A graph with the structure of stage 4c's (module docstring)."""
+    """A graph with the structure of the "frames" stage's (module docstring)."""
     rng = np.random.default_rng(seed)
     truth = random_trajectory(rng, frames, 0.02)
     pairs = [(i, i + 1) for i in range(frames - 1)]

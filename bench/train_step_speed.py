@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -16,11 +17,14 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from pipelines.training.datasets import PairDataset, PairRecord
-from pipelines.training.run_config import TrainConfig, resolve_config
-from pipelines.training.trainer import Trainer
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
 
-DEMO = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "demo_pair"
+from pipelines.training.datasets import PairDataset, PairRecord  # noqa: E402
+from pipelines.training.run_config import TrainConfig, resolve_config  # noqa: E402
+from pipelines.training.trainer import Trainer  # noqa: E402
+
+DEMO = ROOT.parent / "shared" / "data" / "demo_pair"
 NARROW = {"base": "3dmatch-lite", "name": "3dmatch-lite-narrow", "init_dim": 32,
           "group_norm": 16, "transformer_input_dim": 512, "hidden_dim": 128, "backbone_output_dim": 128}
 VOXEL_5CM = {"base": "3dmatch-lite", "name": "3dmatch-lite-5cm", "voxel_size": 0.05,

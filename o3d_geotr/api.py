@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import numbers
 import time
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import NamedTuple
+from typing import Callable, NamedTuple
+
+from .threads import AUTO, call_threads, check_threads, thread_limit  # first: before torch loads
 
 import numpy as np
 import open3d as o3d
@@ -20,8 +23,8 @@ from scipy.spatial import cKDTree
 from .allocator import tune_malloc
 from .checkpoint import check_state_dict, read_checkpoint
 from .config import GeoTransformerConfig, config_from_dict, get_config
-from .inputs import (as_points, check_not_empty, drop_non_finite, limit_points, voxel_downsample,
-                     warn_if_wrong_units)
+from .inputs import (NetworkClouds, as_points, budget_notice, check_not_empty, drop_non_finite,
+                     extent, fit_budgets, scale_notice, warn_if_wrong_units)
 from .model import GeoTransformer
 from .ops.pyramid import calibrate_neighbor_limits
 from .registration.orientations import apply_motion, motions_about_centroid, pooled_inlier_counts
@@ -33,6 +36,7 @@ reg = o3d.pipelines.registration
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "geotransformer_indoor_5cm.pth"
 ESTIMATIONS = ("lgr", "svd", "ransac")
 MODEL_VOXEL = "auto"      # voxel_size default: the voxel the loaded model was trained at
+MODEL_BUDGET = "auto"     # max_points / max_superpoints default: the loaded model's budgets
 MIN_INPUT_POINTS = 16
 
 
@@ -51,6 +55,8 @@ class Correspondences:
     transformation: np.ndarray         # (4, 4) source -> target, from the chosen estimation
     timings: dict = field(default_factory=dict)   # seconds per step
     counts: dict = field(default_factory=dict)    # points / superpoints seen by the network
+    network_voxel_size: float | None = None       # caller units; None: points as given
+    threads: int | None = None                    # torch threads the call ran with
 
     def as_vector2i(self) -> o3d.utility.Vector2iVector:
         """(source, target) index pairs, as Open3D's `correspondence_set` holds them."""
@@ -59,14 +65,29 @@ class Correspondences:
 
 
 @dataclass
-class _Prepared:
-    points: np.ndarray       # model-frame points fed to the network
+class _Cloud:
+    """A caller's cloud, cleaned: its finite rows in caller units and in metres."""
     original: np.ndarray     # caller's finite points (caller units)
     kept: np.ndarray         # caller row index of each `original` row
+    metres: np.ndarray       # original x scale
+
+
+@dataclass
+class _Inputs:
+    """Both clouds cleaned and as the network sees them."""
+    source: _Cloud
+    target: _Cloud
+    fit: NetworkClouds
+    to_network: float        # network frame = caller units x to_network
+
+    @property
+    def voxel_size(self) -> float | None:
+        """The voxel (caller units) the network's points were voxelised at (None: as given)."""
+        return None if self.fit.voxel_size is None else self.fit.voxel_size / self.to_network
 
 
 class _Pass(NamedTuple):
-    """One network pass, in model units, mapped back to the unmoved source."""
+    """One network pass, in network units, mapped back to the unmoved source."""
     source_points: np.ndarray
     target_points: np.ndarray
     scores: np.ndarray
@@ -74,13 +95,41 @@ class _Pass(NamedTuple):
     counts: dict
 
 
-class GeoTransformerRegistration:
-    """A loaded model plus its pre-processing; reuse it across calls to avoid reloading."""
+def _budget(value, model_value: int | None, name: str) -> int | None:
+    """A per-call budget: "auto" -> the model's, None -> no limit, else a whole number >= 1."""
+    if value == MODEL_BUDGET:
+        return model_value
+    if value is not None and (isinstance(value, bool) or not isinstance(value, numbers.Integral)
+                              or value < 1):
+        raise ValueError(f"{name} must be a whole number >= 1, None (no limit) or "
+                         f"'{MODEL_BUDGET}' (the model's {model_value}), got {value!r}")
+    return None if value is None else int(value)
 
-    def __init__(self, model: GeoTransformer, neighbor_limits: list[int] | None):
+
+def _unit_factor(scale: float | None) -> float:
+    """The factor from the caller's units to metres."""
+    factor = 1.0 if scale is None else float(scale)
+    if not factor > 0 or not np.isfinite(factor):
+        raise ValueError(f"scale must be a positive number (e.g. 0.001 for millimetres), got {scale}")
+    return factor
+
+
+def _no_progress(stage: str) -> None:
+    """The default progress callback: says nothing."""
+
+
+class GeoTransformerRegistration:
+    """A loaded model plus its pre-processing; reuse it across calls to avoid reloading.
+
+    threads: torch threads per call: "auto" (the cores no other process is running on, at most
+    torch's setting; `threads.call_threads`), a number, or None (torch's setting as it is)."""
+
+    def __init__(self, model: GeoTransformer, neighbor_limits: list[int] | None,
+                 threads: int | str | None = AUTO):
         self.model = model.eval()
         self.cfg: GeoTransformerConfig = model.cfg
         self.neighbor_limits = list(neighbor_limits) if neighbor_limits is not None else None
+        self.threads = check_threads(threads)
 
     @property
     def device(self) -> torch.device:
@@ -100,21 +149,33 @@ class GeoTransformerRegistration:
                              f"'{MODEL_VOXEL}' (the model's {self.cfg.voxel_size:g} m), got {voxel_size!r}")
         return voxel_size
 
-    def _prepare(self, cloud, name: str, voxel_size: float | None, scale: float | None,
-                 max_points: int | None, seed: int) -> _Prepared:
+    def _clean(self, cloud, name: str, factor: float, check_units: bool) -> tuple[_Cloud, bool]:
+        """The cloud's finite points, and whether it got the wrong-units warning."""
         points = as_points(cloud, name)
         check_not_empty(points, name, MIN_INPUT_POINTS)
         original, kept = drop_non_finite(points, name, MIN_INPUT_POINTS)
-        factor = 1.0 if scale is None else float(scale)
-        if not factor > 0 or not np.isfinite(factor):
-            raise ValueError(f"scale must be a positive number (e.g. 0.001 for millimetres), got {scale}")
-        model_points = original * factor
-        if scale is None:
-            warn_if_wrong_units(model_points, name, self.cfg.voxel_size)
-        if voxel_size is not None:
-            model_points = voxel_downsample(model_points, voxel_size)
-        model_points = limit_points(model_points, max_points, seed)
-        return _Prepared(model_points.astype(np.float32), original, kept)
+        metres = original * factor
+        wrong_units = check_units and warn_if_wrong_units(metres, name, self.cfg.training_extent_m)
+        return _Cloud(original, kept, metres), wrong_units
+
+    def _inputs(self, source, target, voxel_size: float | None, scale: float | None,
+                max_points, max_superpoints, seed: int) -> _Inputs:
+        """Both clouds cleaned and brought within the budgets; one notice says what the budgets
+        did and, for clouds wider than the model's training scenes, what suits them better."""
+        factor = _unit_factor(scale)
+        max_points = _budget(max_points, self.cfg.max_points, "max_points")
+        max_superpoints = _budget(max_superpoints, self.cfg.max_superpoints, "max_superpoints")
+        src, src_units = self._clean(source, "source", factor, scale is None)
+        ref, ref_units = self._clean(target, "target", factor, scale is None)
+        fit = fit_budgets([src.metres, ref.metres], self.cfg, voxel_size, max_points,
+                          max_superpoints, seed)
+        spans = [(name, extent(c.metres)) for name, c, units in
+                 (("source", src, src_units), ("target", ref, ref_units)) if not units]
+        notes = [budget_notice(fit, ["source", "target"], self.cfg, max_points, max_superpoints),
+                 scale_notice(spans, self.cfg)]
+        if any(notes):
+            warnings.warn("; ".join(n for n in notes if n), stacklevel=4)
+        return _Inputs(src, ref, fit, factor * fit.coarsening)
 
     def _check_superpoints(self, pyramid, ref_size: int, src_size: int) -> None:
         """ValueError when a cloud gives too few superpoints for the network (the pyramid
@@ -139,14 +200,20 @@ class GeoTransformerRegistration:
 
     # -- matching -----------------------------------------------------------------------
     def match(self, source, target, voxel_size: float | str | None = MODEL_VOXEL, scale: float | None = None,
-              max_points: int | None = 30000, estimation: str = "lgr", seed: int = 0,
-              orientations: int | None = None) -> Correspondences:
+              max_points: int | str | None = MODEL_BUDGET, estimation: str = "lgr", seed: int = 0,
+              orientations: int | None = None, max_superpoints: int | str | None = MODEL_BUDGET,
+              progress: Callable[[str], None] | None = None) -> Correspondences:
         """Correspondences and transformation (source -> target) for a pair of clouds.
 
+        max_points, max_superpoints: budgets per cloud on what the network sees ("auto": the
+        model's, `GeoTransformerConfig.max_points` / `max_superpoints`; None: no limit). Beyond
+        them the network sees a seeded sample of the points, and the pair at a coarser voxel;
+        a warning says what was applied.
         orientations: network passes over rotated copies of the source (the identity first,
         then seeded random rotations about its centroid); the pass whose estimate most of the
         pooled correspondences agree with wins (`registration.orientations`). None: the
-        model's setting (`orientations` in its config; 1 is the paper's single pass)."""
+        model's setting (`orientations` in its config; 1 is the paper's single pass).
+        progress: called with a short line as each stage starts (the command line shows them)."""
         if estimation not in ESTIMATIONS:
             raise ValueError(f"estimation must be one of {', '.join(ESTIMATIONS)}, got {estimation!r}")
         orientations = self.cfg.orientations if orientations is None else orientations
@@ -154,33 +221,45 @@ class GeoTransformerRegistration:
                                                   and orientations >= 1):
             raise ValueError(f"orientations must be a whole number >= 1 (1: one pass, as in the "
                              f"paper), got {orientations!r}")
-        orientations = int(orientations)
-        timings = {"preprocess": 0.0, "network": 0.0}
+        with thread_limit(call_threads(self.threads)):
+            return self._match(source, target, self.input_voxel_size(voxel_size), scale, max_points,
+                               max_superpoints, estimation, seed, int(orientations),
+                               progress or _no_progress)
+
+    def _match(self, source, target, voxel_size: float | None, scale: float | None, max_points,
+               max_superpoints, estimation: str, seed: int, orientations: int,
+               progress: Callable[[str], None]) -> Correspondences:
+        """`match` once its arguments are checked and the threads chosen."""
+        timings = {"inputs": 0.0, "pyramid": 0.0, "network": 0.0}
         t0 = time.perf_counter()
-        voxel_size = self.input_voxel_size(voxel_size)
-        src = self._prepare(source, "source", voxel_size, scale, max_points, seed)
-        ref = self._prepare(target, "target", voxel_size, scale, max_points, seed)
-        timings["preprocess"] += time.perf_counter() - t0
-        passes = [self._network_pass(src.points, ref.points, motion, timings)
-                  for motion in motions_about_centroid(src.points, orientations - 1, seed)]
+        progress("preparing the clouds")
+        inputs = self._inputs(source, target, voxel_size, scale, max_points, max_superpoints, seed)
+        src_points, ref_points = inputs.fit.points
+        timings["inputs"] += time.perf_counter() - t0
+        passes = []
+        for i, motion in enumerate(motions_about_centroid(src_points, orientations - 1, seed)):
+            progress(f"network pass {i + 1}/{orientations}: {len(src_points)} + {len(ref_points)} points")
+            passes.append(self._network_pass(src_points, ref_points, motion, timings))
         best = passes[0] if len(passes) == 1 else _best_pass(passes, self.cfg.matching_radius)
-        factor = 1.0 if scale is None else float(scale)
+        factor = inputs.to_network
         src_pts, ref_pts, scores = best.source_points / factor, best.target_points / factor, best.scores
         transform = best.transformation
         transform[:3, 3] /= factor
         t0 = time.perf_counter()
         if estimation != "lgr" and len(scores) >= 3:
+            progress(f"estimation: {estimation}")
             transform = _estimate(src_pts, ref_pts, scores, estimation, self.cfg.lgr.acceptance_radius / factor, seed)
         timings["estimation"] = time.perf_counter() - t0
-        return Correspondences(src_pts, ref_pts, scores, _nearest_rows(src, src_pts),
-                               _nearest_rows(ref, ref_pts), transform, timings, best.counts)
+        return Correspondences(src_pts, ref_pts, scores, _nearest_rows(inputs.source, src_pts),
+                               _nearest_rows(inputs.target, ref_pts), transform, timings,
+                               best.counts, inputs.voxel_size, torch.get_num_threads())
 
     def _forward(self, src_points: np.ndarray, ref_points: np.ndarray, timings: dict):
-        """(pyramid, raw network output) of one pass on model-frame points."""
+        """(pyramid, raw network output) of one pass on network-frame points."""
         t0 = time.perf_counter()
         pyramid = self.model.pyramid(ref_points, src_points, self._limits(ref_points, src_points))
         self._check_superpoints(pyramid, len(ref_points), len(src_points))
-        timings["preprocess"] += time.perf_counter() - t0
+        timings["pyramid"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         with torch.no_grad():
             out = self.model(pyramid)
@@ -188,20 +267,22 @@ class GeoTransformerRegistration:
         return pyramid, out
 
     def network_output(self, source, target, voxel_size: float | str | None = MODEL_VOXEL,
-                       scale: float | None = None, max_points: int | None = 30000,
-                       seed: int = 0) -> tuple[dict, np.ndarray, np.ndarray]:
+                       scale: float | None = None, max_points: int | str | None = MODEL_BUDGET,
+                       seed: int = 0, max_superpoints: int | str | None = MODEL_BUDGET
+                       ) -> tuple[dict, np.ndarray, np.ndarray]:
         """The raw output of one network pass (superpoint matches, patches, point matches,
-        LGR estimate; model units) with the source and target points the network saw: the
+        LGR estimate; network units) with the source and target points the network saw: the
         stage-by-stage view behind `match(orientations=1)`, for diagnostics."""
-        voxel_size = self.input_voxel_size(voxel_size)
-        src = self._prepare(source, "source", voxel_size, scale, max_points, seed)
-        ref = self._prepare(target, "target", voxel_size, scale, max_points, seed)
-        _, out = self._forward(src.points, ref.points, {"preprocess": 0.0, "network": 0.0})
-        return out, src.points, ref.points
+        with thread_limit(call_threads(self.threads)):
+            inputs = self._inputs(source, target, self.input_voxel_size(voxel_size), scale,
+                                  max_points, max_superpoints, seed)
+            src_points, ref_points = inputs.fit.points
+            _, out = self._forward(src_points, ref_points, {"pyramid": 0.0, "network": 0.0})
+        return out, src_points, ref_points
 
     def _network_pass(self, src_points: np.ndarray, ref_points: np.ndarray, motion: np.ndarray,
                       timings: dict) -> _Pass:
-        """One network pass on the source moved by `motion` (model units): correspondences
+        """One network pass on the source moved by `motion` (network units): correspondences
         and transform mapped back to the unmoved source, and the pass's point counts."""
         moved = apply_motion(src_points, motion).astype(np.float32)
         pyramid, out = self._forward(moved, ref_points, timings)
@@ -214,15 +295,27 @@ class GeoTransformerRegistration:
         return _Pass(src_pts, out["ref_corr_points"].double().cpu().numpy(),
                      out["corr_scores"].double().cpu().numpy(), transform, counts)
 
-    def register(self, source, target, voxel_size: float | str | None = MODEL_VOXEL,
-                 max_correspondence_distance: float | None = None, **kwargs) -> reg.RegistrationResult:
-        """`RegistrationResult` (source -> target) evaluated on the caller's clouds."""
+    def register_with_details(self, source, target, voxel_size: float | str | None = MODEL_VOXEL,
+                              max_correspondence_distance: float | None = None, **kwargs
+                              ) -> tuple[reg.RegistrationResult, Correspondences]:
+        """`register`'s result with the correspondences behind it (their `timings` gain the
+        evaluation's seconds)."""
         voxel_size = self.input_voxel_size(voxel_size)
         corr = self.match(source, target, voxel_size=voxel_size, **kwargs)
         scale = kwargs.get("scale") or 1.0
         if max_correspondence_distance is None:
             max_correspondence_distance = 1.5 * (voxel_size or self.cfg.voxel_size) / scale
-        return evaluate(source, target, corr.transformation, max_correspondence_distance)
+        t0 = time.perf_counter()
+        (kwargs.get("progress") or _no_progress)("evaluation on the full clouds")
+        result = evaluate(source, target, corr.transformation, max_correspondence_distance)
+        corr.timings["evaluation"] = time.perf_counter() - t0
+        return result, corr
+
+    def register(self, source, target, voxel_size: float | str | None = MODEL_VOXEL,
+                 max_correspondence_distance: float | None = None, **kwargs) -> reg.RegistrationResult:
+        """`RegistrationResult` (source -> target) evaluated on the caller's clouds."""
+        return self.register_with_details(source, target, voxel_size, max_correspondence_distance,
+                                          **kwargs)[0]
 
 
 def _best_pass(passes: list[_Pass], radius: float) -> _Pass:
@@ -234,11 +327,12 @@ def _best_pass(passes: list[_Pass], radius: float) -> _Pass:
     return passes[int(np.argmax(counts))]
 
 
-def _nearest_rows(prepared: _Prepared, points: np.ndarray) -> np.ndarray:
+def _nearest_rows(cloud: _Cloud, points: np.ndarray) -> np.ndarray:
+    """The caller's row index of the input point nearest each of `points`."""
     if len(points) == 0:
         return np.zeros(0, dtype=np.int64)
-    _, rows = cKDTree(prepared.original).query(points)
-    return prepared.kept[rows].astype(np.int64)
+    _, rows = cKDTree(cloud.original).query(points)
+    return cloud.kept[rows].astype(np.int64)
 
 
 def _estimate(src: np.ndarray, ref: np.ndarray, scores: np.ndarray, estimation: str,
@@ -276,13 +370,17 @@ def get_information_matrix(source, target, transformation: np.ndarray,
 
 
 def load_model(weights=None, config: str | GeoTransformerConfig = "3dmatch", device: str = "cpu",
-               neighbor_limits: list[int] | None = None) -> GeoTransformerRegistration:
+               neighbor_limits: list[int] | None = None,
+               threads: int | str | None = AUTO) -> GeoTransformerRegistration:
     """Build a GeoTransformer and load weights (path or state_dict; None: the bundled weights).
 
     Project checkpoints carry their own config and neighbour limits; released reference
     checkpoints need the matching `config` name. Loads with strict key and shape checking.
     On CPU it also keeps freed memory for reuse (`allocator.tune_malloc`, process-wide).
+    threads: torch threads per call ("auto": the idle cores, at most torch's setting; a
+    number; None: torch's setting as it is).
     """
+    check_threads(threads)
     if weights is None:
         if not DEFAULT_WEIGHTS.is_file():
             raise ValueError(f"the bundled weights {DEFAULT_WEIGHTS} are missing (reinstall "
@@ -305,7 +403,7 @@ def load_model(weights=None, config: str | GeoTransformerConfig = "3dmatch", dev
     limits = neighbor_limits or checkpoint.get("neighbor_limits") or cfg.neighbor_limits
     if torch_device.type == "cpu":
         tune_malloc()
-    return GeoTransformerRegistration(model.to(torch_device), limits)
+    return GeoTransformerRegistration(model.to(torch_device), limits, threads)
 
 
 def registration_geotransformer(source, target, model: GeoTransformerRegistration | None = None,
@@ -317,7 +415,7 @@ def registration_geotransformer(source, target, model: GeoTransformerRegistratio
     voxel_size: input voxelisation in metres ("auto": the model's own voxel, 2.5 cm for the
     3DMatch checkpoints; None: use the points as given, already voxelised).
     Other keyword arguments go to `GeoTransformerRegistration.match` (scale, max_points,
-    estimation, seed).
+    max_superpoints, estimation, seed, orientations, progress).
     """
     model = model if model is not None else default_model()
     return model.register(source, target, voxel_size=voxel_size,

@@ -47,6 +47,14 @@ class GeoTransformerConfig:
     lgr: LGRConfig = field(default_factory=LGRConfig)
     # Inference: network passes over rotated copies of the source (registration.orientations).
     orientations: int = 1           # 1: the paper's single pass
+    # Inference budgets per cloud (`inputs.fit_budgets`): beyond max_points the network sees a
+    # seeded sample; beyond max_superpoints (its coarsest level: attention is quadratic in
+    # them) it sees the pair at a coarser voxel. None: no limit.
+    max_points: int | None = 30000
+    max_superpoints: int | None = 1000
+    # Largest scene the model was trained on (bounding-box diagonal, metres): wider clouds get
+    # a notice naming a better-suited model or back-end.
+    training_extent_m: float = 20.0
 
     @property
     def init_radius(self) -> float:
@@ -91,12 +99,13 @@ CONFIGS: dict[str, GeoTransformerConfig] = {
     "kitti": GeoTransformerConfig(
         name="kitti", num_stages=5, voxel_size=0.3, base_radius=4.25, base_sigma=2.0,
         transformer_input_dim=2048, hidden_dim=128, sigma_d=4.8, num_points_in_patch=128,
-        matching_radius=0.6, num_correspondences=256, lgr=LGRConfig(k=2, acceptance_radius=1.0)),
+        matching_radius=0.6, num_correspondences=256, lgr=LGRConfig(k=2, acceptance_radius=1.0),
+        training_extent_m=160.0),     # Velodyne scans, ~80 m range
     "modelnet": GeoTransformerConfig(
         name="modelnet", num_stages=3, voxel_size=0.05, base_radius=2.5, base_sigma=2.0,
         fine_stage=0, transformer_input_dim=512, hidden_dim=256, sigma_d=0.2,
         num_points_in_patch=128, matching_radius=0.05, num_correspondences=128,
-        lgr=LGRConfig(k=3, acceptance_radius=0.1)),
+        lgr=LGRConfig(k=3, acceptance_radius=0.1), training_extent_m=4.0),   # objects in the unit sphere
 }
 
 

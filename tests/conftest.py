@@ -76,7 +76,7 @@ def demo_pair():
 @pytest.fixture
 def without_bundled_weights(monkeypatch, tmp_path):
     """An install without the bundled weights: the default path points nowhere, and no model
-    loaded earlier in the session (api's default, the back-ends' cache) stands in for them."""
+    loaded earlier by another test (api's default, the back-ends' cache) stands in for them."""
     from o3d_geotr import api
     from pipelines.reconstruction.backends import geotransformer_model
     monkeypatch.setattr(api, "DEFAULT_WEIGHTS", tmp_path / "absent.pth")

@@ -195,12 +195,17 @@ def test_register_command_writes_json_and_aligned_cloud(tmp_path, golden_state_d
     (b"not a ply", "broken.ply", "read no points"),
     (b"{}", "cloud.json", "unsupported format '.json'"),
     (b"junk", "cloud.npy", "not a readable .npy"),
+    ("cut", "cut.ply", "cut.ply is cut short: its header announces 100 vertex(s)"),
 ])
 def test_register_command_bad_files_exit_2_with_one_line(tmp_path, content, name, message):
     good = tmp_path / "good.npy"
     np.save(good, np.random.default_rng(0).uniform(0, 1, (100, 3)))
     bad = tmp_path / name
-    if content is not None:
+    if content == "cut":     # the first 300 bytes of a binary PLY file
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.load(good)))
+        o3d.io.write_point_cloud(str(bad), cloud)
+        bad.write_bytes(bad.read_bytes()[:300])
+    elif content is not None:
         bad.write_bytes(content)
     run = CliRunner().invoke(main, ["register", str(good), str(bad), "--backend", "fpfh-ransac"])
     assert run.exit_code == 2

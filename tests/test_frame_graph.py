@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from conftest import blank_depth
 from pipelines.io_formats import read_camera_poses_log
 from pipelines.reconstruction.config import load_config
-from pipelines.reconstruction.frame_graph import (BOUNDARY_ODOMETRY_SHARE, FRAME_PAIR_SPACING,
+from pipelines.reconstruction.frame_level import (BOUNDARY_ODOMETRY_SHARE, FRAME_PAIR_SPACING,
                                                   FRAME_PAIRS_PER_EDGE, FramePair, FramePairICP,
                                                   anchor_frame, frame_pair_candidates,
                                                   frame_pose_graph,
@@ -267,7 +267,7 @@ def test_frame_pair_icp_keeps_small_corrections_only():
     than the rule allows; from 1.5 m off the frames do not overlap."""
     config = load_config(None, {})
     register = FramePairICP(discover_rgbd_sequence(FRAMES, config),
-                            config["odometry_degenerate_eigenvalue"])
+                            config.odometry.odometry_degenerate_eigenvalue)
     poses = read_camera_poses_log(FRAMES / "odometry.log")
     logged = np.linalg.inv(poses[2]) @ poses[0]
     verdicts = []
@@ -290,7 +290,7 @@ def test_frame_pair_icp_passes_over_a_frame_without_depth(tmp_path):
     blank_depth(frames / "depth" / "00002.png")
     config = load_config(None, {})
     register = FramePairICP(discover_rgbd_sequence(frames, config),
-                            config["odometry_degenerate_eigenvalue"])
+                            config.odometry.odometry_degenerate_eigenvalue)
     poses = read_camera_poses_log(frames / "odometry.log")
     verdict, _, hessian = register(0, 2, np.linalg.inv(poses[2]) @ poses[0])
     assert verdict == "no depth" and not hessian.any()

@@ -7,6 +7,7 @@ import open3d as o3d
 from scipy.optimize import minimize
 from scipy.spatial.transform import Rotation
 
+from pipelines.reconstruction.config import load_config
 from pipelines.reconstruction.fragments import optimize_fragment_pose_graph
 from pipelines.reconstruction.information import (edge_information, point_to_plane_hessian,
                                                   pose_graph_information)
@@ -156,15 +157,33 @@ def test_open3d_weighs_pose_graph_information_as_the_hessian_says():
 
 
 def test_fragment_optimisation_weighs_stored_hessians_in_open3d_convention():
-    """Stage 1 stores target-side Hessians on its edges (as Open3D's reconstruction system)
-    and optimises with them converted: the optimum is the Hessians' one, and the result's
-    edges keep the stored Hessians."""
+    """The "fragments" stage stores target-side Hessians on its edges (as Open3D's
+    reconstruction system) and optimises with them converted: the optimum is the Hessians'
+    one, and the result's edges keep the stored Hessians."""
     measured, hessians, expected = _disagreeing_edges()
-    config = {"depth_diff_max": 0.07, "preference_loop_closure_odometry": 0.1,
-              "edge_prune_threshold": 0.25}
+    config = load_config(None, {"depth_diff_max": 0.07, "preference_loop_closure_odometry": 0.1,
+                                "edge_prune_threshold": 0.25})
     graph = _two_node_graph(measured, hessians)
     optimized = optimize_fragment_pose_graph(graph, config)
     np.testing.assert_allclose(np.asarray(optimized.nodes[1].pose), expected, atol=1e-3)
     for edge, hessian in zip(optimized.edges, hessians):
         np.testing.assert_array_equal(np.asarray(edge.information), hessian)
     np.testing.assert_array_equal(np.asarray(graph.nodes[1].pose), measured[0])  # unchanged
+
+
+def test_geometric_verdict_tells_a_sliding_plane_from_a_pinned_corner():
+    """One plane constrains only 3 of 6 motion directions (weakest: 0); three walls of a
+    corner pin all 6. Both align perfectly (no residual)."""
+    from pipelines.reconstruction.registration import (geometric_verdict, verification_clouds,
+                                                       verify_pair)
+    plane = np.c_[np.random.default_rng(0).uniform(0, 2, (4000, 2)), np.zeros(4000)]
+    corner = np.concatenate([plane, plane[:, [0, 2, 1]], plane[:, [2, 0, 1]]])
+    weakest = {}
+    for name, points in (("plane", plane), ("corner", corner)):
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+        source, target = verification_clouds([cloud, cloud], 0.05)
+        information, overlap = verify_pair(source, target, np.identity(4), 0.05)
+        verdict = geometric_verdict(source, target, np.identity(4), information, 0.05)
+        assert overlap == 1.0 and verdict["inlier_rmse"] == 0.0
+        weakest[name] = verdict["weakest_direction"]
+    assert weakest["plane"] < 1e-6 < 0.01 < weakest["corner"]

@@ -75,7 +75,7 @@ def test_photometric_residual_is_lowest_at_the_given_pose():
 
     def residual(transformation):
         return photometric_residual(*images, odometry.sequence.intrinsic, transformation,
-                                    config["depth_diff_max"])
+                                    config.odometry.depth_diff_max)
     at_truth = residual(truth)
     assert 0 < at_truth < 0.1
     for axis in range(3):
@@ -147,8 +147,8 @@ def test_plain_wall_slide_is_taken_from_the_initial_motion(tmp_path, monkeypatch
     slid[:3, 3] = [0.06, -0.02, 0.0]
     diagonals = []
     for min_eigenvalue, degenerate in ((0.005, 1), (0.0, 0)):
-        odometry = CheckedOdometry(sequence, {**config,
-                                              "odometry_degenerate_eigenvalue": min_eigenvalue})
+        odometry = CheckedOdometry(sequence, config.replace(
+            odometry_degenerate_eigenvalue=min_eigenvalue))
         monkeypatch.setattr(odometry, "rgbd", lambda s, t, init: (True, slid, np.identity(6)))
         success, transformation, information = odometry(0, 1, np.identity(4))
         assert success and odometry.degenerate == degenerate
@@ -233,9 +233,9 @@ def test_consecutive_odometry_starts_from_the_previous_motion(monkeypatch, mode)
 
 @pytest.mark.parametrize("mode", ["constant_velocity", "identity"])
 def test_odometry_between_fragments_is_stage_one_odometry_of_that_pair(mode):
-    """The link from fragment frames 0-3 to the next fragment's first frame 4 (stages 2 and
-    4c) is what stage 1 gives pair 3 -> 4 inside one fragment of frames 0-4: the same start,
-    the same checked result."""
+    """The link from fragment frames 0-3 to the next fragment's first frame 4 (stages
+    "registration" and "frames") is what the "fragments" stage gives pair 3 -> 4 inside one
+    fragment of frames 0-4: the same start, the same checked result."""
     config = load_config(None, {"odometry_init": mode})
     sequence = discover_rgbd_sequence(FRAMES, config)
     whole, _ = make_fragment_pose_graph(sequence, range(5), config)

@@ -52,6 +52,18 @@ def test_fragments_in_worker_processes_equal_one_process(run, tmp_path):
             == (tmp_path / "single" / "scene" / "trajectory.log").read_bytes())
 
 
+def test_a_sequence_shorter_than_one_fragment_reconstructs(tmp_path):
+    """5 frames and 100 frames per fragment: one fragment, nothing to register; its frames'
+    poses are the fragment's own, and the scene is fused from them."""
+    report = reconstruct(FRAMES, tmp_path / "out", {**CONFIG, "n_frames_per_fragment": 100})
+    assert report["stages"]["fragments"]["fragments"] == 1
+    assert report["stages"]["registration"]["pairs"] == 0
+    frame_poses = read_camera_poses_log(tmp_path / "out" / "scene" / "trajectory.log")
+    np.testing.assert_allclose(frame_poses, fragment_poses(tmp_path / "out", 0), atol=1e-9)
+    assert len(o3d.io.read_triangle_mesh(str(tmp_path / "out" / "scene" / "integrated.ply"))
+               .triangles) > 1000
+
+
 def test_an_error_in_a_worker_is_the_pipeline_error(tmp_path):
     """A fragment whose frames all lack depth fails in its worker process (its warnings
     print there); the error reaches the caller as the same clear ValueError."""
@@ -71,6 +83,19 @@ def test_mesh_is_non_empty_and_coloured(run):
     assert mesh.has_vertex_colors()
     assert report["stages"]["scene"]["mesh_vertices"] == len(mesh.vertices)
     assert len(o3d.io.read_point_cloud(str(out / "scene" / "integrated_points.ply")).points)
+
+
+def test_preview_shows_the_scene(run):
+    """scene/preview.png is a render of the fused mesh: the scene covers a good part of the
+    picture, in more than one shade (a lit surface, not a flat fill)."""
+    out, report = run
+    assert report["stages"]["preview"]["written"] is True
+    image = np.asarray(o3d.io.read_image(str(out / "scene" / "preview.png")))[..., :3]
+    assert image.shape == (720, 960, 3)
+    background = image[0, 0].astype(int)
+    covered = np.abs(image.astype(int) - background).sum(axis=2) > 30
+    assert 0.05 < covered.mean() < 0.95
+    assert len(np.unique(image[covered].reshape(-1, 3) // 16, axis=0)) > 20
 
 
 def test_trajectory_matches_given_poses(run):
@@ -121,7 +146,7 @@ def test_outputs_and_report(run):
         "fragment_000.ply", "fragment_001.ply", "fragment_002.ply"]
     on_disk = json.loads((out / "report.json").read_text())
     assert on_disk["stages"].keys() == report["stages"].keys() == {
-        "fragments", "registration", "optimization", "refinement", "frames", "scene"}
+        "fragments", "registration", "optimization", "refinement", "frames", "scene", "preview"}
     frames = o3d.io.read_pose_graph(str(out / "scene" / "frame_registration_optimized.json"))
     assert len(frames.nodes) == on_disk["stages"]["frames"]["frames"] == 5
     assert on_disk["stages"]["frames"]["odometry_between_fragments"] == 2
@@ -194,7 +219,7 @@ def test_loop_closure_discovery_redoes_refinement_only(run, tmp_path):
 
 @pytest.mark.parametrize("kill_when", ["fragments/fragment_000.json", ".state/fragments.json"])
 def test_resume_after_kill_gives_same_trajectory(run, tmp_path, kill_when):
-    """Killed while the first fragment is made, or after stage 1; the rerun ends the same."""
+    """Killed while the first fragment is made, or after the "fragments" stage; the rerun ends the same."""
     out, _ = run
     killed = tmp_path / "killed"
     code = (f"import sys; sys.path.insert(0, {str(REPO)!r}); from pipelines import reconstruct; "
@@ -218,7 +243,8 @@ def test_resume_after_kill_gives_same_trajectory(run, tmp_path, kill_when):
 
 def test_fragment_folder_input_skips_stage_one(run, tmp_path):
     """Fragments 0, 2, 3 are the RGB-D run's; fragment 1 is a sphere, which matches nothing
-    in a room, so it is left out of the graph and the trajectory (entries 0, 2, 3)."""
+    in a room, so it is not placed (named, with the reason) and left out of the trajectory
+    (entries 0, 2, 3)."""
     out, _ = run
     folder = tmp_path / "fragments"
     folder.mkdir()
@@ -232,7 +258,9 @@ def test_fragment_folder_input_skips_stage_one(run, tmp_path):
     assert report["depth_max_auto"] is None      # no depth is read
     registration = report["stages"]["registration"]
     assert registration["fragments_in_graph"] == [0, 2, 3]
-    assert registration["fragments_dropped"] == [str(folder / "cloud_bin_1.ply")]
+    [not_placed] = registration["fragments_not_placed"]
+    assert not_placed["fragment"] == str(folder / "cloud_bin_1.ply")
+    assert not_placed["reason"].startswith("no pair of it passed the weak-edge rule (best: ")
     entries = read_trajectory_log(tmp_path / "out" / "scene" / "trajectory.log")
     assert [meta[0] for meta, _ in entries] == [0, 2, 3]
     rgbd = o3d.io.read_pose_graph(str(out / "scene" / "refined_registration_optimized.json"))
@@ -279,7 +307,25 @@ def test_geotransformer_cache_key_follows_the_weight_file(tmp_path):
     copy = tmp_path / "copy.pth"
     shutil.copy(DEFAULT_WEIGHTS, copy)
     other = export_weights(DEFAULT_WEIGHTS, tmp_path / "one_pass.pth", {"orientations": 1})
-    as_copy = backend_settings("geotransformer", {**config, "geotransformer_weights": str(copy)})
-    as_other = backend_settings("geotransformer", {**config, "geotransformer_weights": str(other)})
+    as_copy = backend_settings("geotransformer", config.replace(geotransformer_weights=str(copy)))
+    as_other = backend_settings("geotransformer", config.replace(geotransformer_weights=str(other)))
     assert as_copy["weights_digest"] == bundled["weights_digest"]
     assert as_other["weights_digest"] != bundled["weights_digest"]
+
+
+def test_every_fragment_left_out_is_named_with_its_reason():
+    """Fragments 0-1-2 are linked; 3-4 are linked only to each other; 5 has no kept edge."""
+    from pipelines.reconstruction.registration import largest_component, not_placed_reasons
+
+    def edge(s, t, kept, overlap):
+        return {"source": s, "target": t, "kept": kept, "overlap": overlap,
+                "reason": f"overlap {overlap:.3f}" + ("" if kept else " < min_overlap_ratio 0.3")}
+    edges = [edge(0, 1, True, 0.6), edge(1, 2, True, 0.5), edge(3, 4, True, 0.4),
+             edge(2, 5, False, 0.2), edge(4, 5, False, 0.1)]
+    nodes = largest_component(6, edges)
+    assert nodes == [0, 1, 2]
+    reasons = not_placed_reasons(6, nodes, edges)
+    assert sorted(reasons) == [3, 4, 5]
+    assert reasons[3].startswith("its kept edges link it only to fragment(s) [4], outside")
+    assert reasons[5] == ("no pair of it passed the weak-edge rule (best: with fragment 2, "
+                          "overlap 0.200 < min_overlap_ratio 0.3)")

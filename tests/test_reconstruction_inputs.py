@@ -14,7 +14,8 @@ from cli import main
 from conftest import blank_depth
 from pipelines import reconstruct
 from pipelines.reconstruction.cli import metres_or_auto
-from pipelines.reconstruction.config import DEFAULT_CONFIG, load_config
+from pipelines.reconstruction.config import (DEFAULT_CONFIG, STAGE_SETTINGS,
+                                            ReconstructionConfig, load_config)
 from pipelines.reconstruction.depth_range import auto_depth_max, sample_frame_indices
 from pipelines.reconstruction.inputs import FragmentSet, RGBDSequence, discover_input
 from pipelines.reconstruction.workers import worker_count
@@ -172,6 +173,26 @@ def test_fragment_folder_with_one_file(tmp_path):
     assert "cloud_bin_0.ply" in message and "at least two" in message
 
 
+@pytest.mark.parametrize("ascii", [False, True])
+def test_cut_short_fragment_is_a_clear_error_and_nothing_is_written(tmp_path, ascii):
+    """The first 3000 bytes of a PLY file: Open3D would return the header's point count of
+    made-up points; `reconstruct` names the file and writes nothing."""
+    rng = np.random.default_rng(0)
+    fragments = tmp_path / "fragments"
+    fragments.mkdir()
+    for i in range(3):
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rng.random((16000, 3))))
+        o3d.io.write_point_cloud(str(fragments / f"cloud_bin_{i}.ply"), cloud, write_ascii=ascii)
+    cut = fragments / "cloud_bin_1.ply"
+    cut.write_bytes(cut.read_bytes()[:3000])
+    result = CliRunner().invoke(main, ["reconstruct", str(fragments), "--out",
+                                       str(tmp_path / "out"), "--quiet"])
+    assert result.exit_code == 2, result.output
+    assert "cloud_bin_1.ply is cut short" in result.output and "16000" in result.output
+    assert result.output.strip().count("\n") == 0
+    assert not (tmp_path / "out").exists()
+
+
 def test_fragment_folder_natural_order(tmp_path):
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.random.rand(10, 3)))
     for i in (10, 2, 1):
@@ -184,14 +205,14 @@ def test_fragment_folder_natural_order(tmp_path):
 
 def test_config_defaults_aliases_and_errors(tmp_path):
     config = load_config()
-    assert config == {**DEFAULT_CONFIG}
-    assert config["global_registration"] == "geotransformer"
-    assert load_config(None, {"global_registration": "ransac"})["global_registration"] == \
-        "fpfh-ransac"
+    assert config == ReconstructionConfig() and config.to_open3d() == DEFAULT_CONFIG
+    assert config.registration.global_registration == "geotransformer"
+    assert load_config(None, {"global_registration": "ransac"}).registration \
+        .global_registration == "fpfh-ransac"
     path = tmp_path / "config.json"
     path.write_text(json.dumps({"voxel_size": 0.04, "name": "open3d", "template_fragment": "x"}))
-    assert load_config(path, {"voxel_size": None})["voxel_size"] == 0.04
-    assert load_config(path, {"voxel_size": 0.03})["voxel_size"] == 0.03
+    assert load_config(path, {"voxel_size": None}).registration.voxel_size == 0.04
+    assert load_config(path, {"voxel_size": 0.03}).registration.voxel_size == 0.03
     with pytest.raises(ValueError, match="voxl_size"):
         load_config(None, {"voxl_size": 1})
     with pytest.raises(ValueError, match="global_registration"):
@@ -209,6 +230,30 @@ def test_config_defaults_aliases_and_errors(tmp_path):
     path.write_text("{not json")
     with pytest.raises(ValueError, match="not valid JSON"):
         load_config(path)
+
+
+def test_config_sections_round_trip_open3d_keys():
+    """Every flat key lands in one section and comes back unchanged; `replace` checks."""
+    keys = {**DEFAULT_CONFIG, "voxel_size": 0.04, "depth_max": 3.5, "icp_method": "point_to_plane"}
+    config = ReconstructionConfig.from_open3d(keys)
+    assert config.to_open3d() == keys and config.input.depth_max == 3.5
+    assert config.replace(seed=3).registration.seed == 3
+    with pytest.raises(ValueError, match="voxel_size"):
+        config.replace(voxel_size=-1.0)
+
+
+def test_stage_resume_keys_depend_on_the_same_settings():
+    """Resume keys (hashes of each stage's settings) stay those of earlier runs, so runs
+    made with the flat config resume: the sets are as the stages read them."""
+    assert STAGE_SETTINGS["optimization"] == ("voxel_size", "preference_loop_closure_registration",
+                                              "edge_prune_threshold")
+    assert set(STAGE_SETTINGS["scene"]) == {"tsdf_cubic_size", "sdf_trunc", "block_count",
+                                            "depth_max", "depth_scale", "frame_rate",
+                                            "frame_level_optimization"}
+    assert set(STAGE_SETTINGS["registration"]) == {
+        "voxel_size", "global_registration", "geotransformer_weights", "min_overlap_ratio",
+        "ransac_max_iteration", "ransac_confidence", "seed", "icp_method"}
+    assert STAGE_SETTINGS["preview"] == ()
 
 
 @needs_frames

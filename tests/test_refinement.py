@@ -78,8 +78,8 @@ def _evaluation(fitness: float, inlier_rmse: float) -> reg.RegistrationResult:
 
 def test_icp_guard_weighs_inlier_share_and_residual_together():
     distance = 1.4 * 0.05 / 4   # the finest refinement scale
-    # the demo's edge 0-1 (BENCHMARKS.md, session 15): from a 27 mm-off start ICP reached
-    # 2 mm, trading 0.15 % of fitness for a 20 % lower RMSE -- that is convergence
+    # the demo's edge 0-1 (docs/design.md, "ICP divergence guard"): from a 27 mm-off start ICP
+    # reached 2 mm, trading 0.15 % of fitness for a 20 % lower RMSE -- that is convergence
     start, converged = _evaluation(0.8800, 0.00662), _evaluation(0.8785, 0.00527)
     assert truncated_cost(converged, distance) < truncated_cost(start, distance)
     # losing a fifth of the inliers is worse, even at a lower residual

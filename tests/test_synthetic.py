@@ -17,13 +17,17 @@ from scipy import ndimage
 from scipy.spatial import cKDTree
 
 from cli import main
+from conftest import require_shared
 from pipelines.io_formats import (read_camera_poses_log, read_gt_info, read_gt_log,
                                   read_overlap_log)
 from pipelines.synthetic import (Renderer, SynthConfig, build_scene, generate_dataset,
                                  generate_scene, make_trajectory)
 from pipelines.synthetic.fragments import FragmentFusion, information_matrix
+from pipelines.synthetic.furniture import Placed, mesh_object
 from pipelines.synthetic.layout import CELL, LAYOUT_KINDS
+from pipelines.synthetic.meshes import MAX_TRIANGLES, load_library
 from pipelines.synthetic.noise import noisy_depth
+from pipelines.synthetic.primitives import MeshBuilder
 from pipelines.synthetic.trajectory import obstacle_mask
 
 SMALL = dict(width=160, height=120, frames=60, frames_per_fragment=15)
@@ -299,21 +303,28 @@ def _stands_on(item, parent, eps: float = 1e-6) -> bool:
                 parent.item.size[2] + eps)
 
 
+def _floor_footprints_checked(scene) -> list[tuple[float, float, float, float]]:
+    """Footprints of the floor items, after checking that they and the raised objects keep
+    apart and that each raised object stands on furniture, under the ceiling."""
+    floor = [p for p in scene.items if p.position[2] == 0]
+    raised = [p for p in scene.items if p.position[2] > 0]
+    feet = [p.footprint() for p in floor]
+    assert not any(_overlaps(feet[a], feet[b])
+                   for a in range(len(feet)) for b in range(a + 1, len(feet)))
+    assert not any(_solids_overlap(raised[a], raised[b])
+                   for a in range(len(raised)) for b in range(a + 1, len(raised)))
+    for item in raised:
+        assert item.position[2] + item.item.size[2] <= scene.plan.height
+        assert any(_stands_on(item, parent) for parent in scene.items)
+    return feet
+
+
 @pytest.mark.parametrize("kind", LAYOUT_KINDS)
 def test_layouts_keep_objects_apart_and_the_camera_clear(kind):
     for seed in range(3):
         scene = build_scene(np.random.default_rng(seed), kind)
-        floor = [p for p in scene.items if p.position[2] == 0]
-        raised = [p for p in scene.items if p.position[2] > 0]
-        assert len(floor) >= 2 or kind == "corridor"
-        feet = [p.footprint() for p in floor]
-        assert not any(_overlaps(feet[a], feet[b])
-                       for a in range(len(feet)) for b in range(a + 1, len(feet)))
-        assert not any(_solids_overlap(raised[a], raised[b])
-                       for a in range(len(raised)) for b in range(a + 1, len(raised)))
-        for item in raised:  # each object stands on one piece of furniture, under the ceiling
-            assert item.position[2] + item.item.size[2] <= scene.plan.height
-            assert any(_stands_on(item, parent) for parent in scene.items)
+        feet = _floor_footprints_checked(scene)
+        assert len(feet) >= 2 or kind == "corridor"
         blocked = obstacle_mask(scene)
         for x0, y0, x1, y1 in feet:  # furniture stands inside the rooms, off the walls
             i0, j0 = scene.grid.to_cell([x0, y0]) + 1
@@ -392,3 +403,128 @@ def test_kinect_v1_model_follows_nguyen_and_adds_flying_pixels_and_holes():
     assert between["icl-nuim"] == 0 and between["kinect-v1"] > 20
     with pytest.raises(ValueError, match="sensor"):
         noisy_depth(plane, facing, np.random.default_rng(0), 0.4, 5.0, "lidar")
+
+
+def _write_quad_box_obj(path: Path, size: tuple[float, float, float]) -> None:
+    """A box of six quads as an OBJ file (Open3D's reader would skip every face)."""
+    corners = [(x, y, z) for x in (0, size[0]) for y in (0, size[1]) for z in (0, size[2])]
+    quads = ["1 2 4 3", "5 7 8 6", "1 5 6 2", "3 4 8 7", "1 3 7 5", "2 6 8 4"]
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("".join(f"v {x} {y} {z}\n" for x, y, z in corners) +
+                    "".join(f"f {q}\n" for q in quads))
+
+
+def _world_vertices(placed: Placed) -> np.ndarray:
+    builder = MeshBuilder()
+    placed.add_to(builder)
+    return builder.build().vertices
+
+
+def test_mesh_loader_levels_normalises_and_keeps_colours(tmp_path):
+    """y-up groups turn z-up, quad OBJ files triangulate, meshes fill their unit box, vertex
+    colours survive; point clouds and flat meshes are left out."""
+    root = tmp_path / "meshes"
+    scan = o3d.geometry.TriangleMesh.create_box(0.1, 0.4, 0.2)  # tall along y
+    scan.paint_uniform_color([1.0, 0.0, 0.0])
+    (root / "stanford_scans").mkdir(parents=True)
+    o3d.io.write_triangle_mesh(str(root / "stanford_scans" / "tall_scan.ply"), scan)
+    _write_quad_box_obj(root / "misc_furniture" / "box_armchair.obj", (2.0, 3.0, 1.0))
+    (root / "rgbd_scenes_v2_real").mkdir()
+    o3d.io.write_point_cloud(str(root / "rgbd_scenes_v2_real" / "cloud.ply"),
+                             scan.sample_points_uniformly(100))
+    (root / "modelnet_subset").mkdir()
+    (root / "modelnet_subset" / "flat_table.off").write_text("OFF\n3 1 0\n0 0 0\n1 0 0\n0 1 0\n"
+                                                           "3 0 1 2\n")
+    library = load_library(str(root))
+    assert [a.name for a in library.floor] == ["misc_furniture/box_armchair"]
+    assert [a.name for a in library.small] == ["stanford_scans/tall_scan"]
+    chair, figurine = library.floor[0], library.small[0]
+    assert len(chair.triangles) == 12
+    np.testing.assert_allclose(chair.proportions, [2 / 3, 1 / 3, 1])  # y was up
+    np.testing.assert_allclose(figurine.proportions, [0.25, 0.5, 1])
+    for asset in (chair, figurine):
+        np.testing.assert_allclose(asset.vertices.min(0), [-0.5, -0.5, 0], atol=1e-12)
+        np.testing.assert_allclose(asset.vertices.max(0), [0.5, 0.5, 1], atol=1e-12)
+    rng = np.random.default_rng(0)
+    armchair = mesh_object(rng, chair)
+    assert 0.8 <= armchair.size[2] <= 1.0 and max(armchair.size) <= 1.0
+    small = mesh_object(rng, figurine, max_height=0.05)
+    assert small.size[2] == pytest.approx(0.05)
+    soup = MeshBuilder()
+    Placed(small, (1.0, 2.0, 0.7), 0.3).add_to(soup)
+    np.testing.assert_allclose(soup.build().colors, np.broadcast_to([1.0, 0, 0], (12, 3)))
+
+
+def test_object_meshes_folder_must_hold_meshes(tmp_path):
+    missing, empty = tmp_path / "missing", tmp_path / "empty"
+    with pytest.raises(ValueError, match=f"{missing} is not a folder; expected <folder>/<group>"):
+        SynthConfig(object_meshes=missing)
+    empty.mkdir()
+    (empty / "notes.txt").write_text("no meshes here")
+    with pytest.raises(ValueError, match="has no .off/.obj/.ply meshes; expected"):
+        SynthConfig(object_meshes=empty)
+    (empty / "scans").mkdir()
+    o3d.io.write_point_cloud(str(empty / "scans" / "cloud.ply"), o3d.geometry.PointCloud(
+        o3d.utility.Vector3dVector(np.random.default_rng(0).random((10, 3)))))
+    with pytest.raises(ValueError, match="no mesh with triangles"):
+        load_library(str(empty))
+    result = CliRunner().invoke(main, ["synth", str(tmp_path / "out"), "--object-meshes",
+                                       str(missing)])
+    assert result.exit_code == 2 and "is not a folder" in result.output
+    assert not (tmp_path / "out").exists()
+
+
+def test_real_meshes_stand_upright_on_the_floor_and_supports():
+    """ModelNet furniture and chairs on the floor (0.5-2 m), Stanford scans and monitors on
+    supports (10-40 cm), each filling its box, apart from everything else."""
+    library = load_library(str(require_shared("assets", "object_meshes")))
+    assert (len(library.floor), len(library.small)) == (10, 8)  # no point cloud, no tilted scan
+    assert all(len(a.triangles) <= 2 * MAX_TRIANGLES for a in library.floor + library.small)
+    for kind, seed in (("room", 0), ("multi_room", 1)):
+        scene = build_scene(np.random.default_rng(seed), kind, library)
+        plain = build_scene(np.random.default_rng(seed), kind)
+        assert scene.summary()["triangles"] > plain.summary()["triangles"] + 5000
+        _floor_footprints_checked(scene)
+        meshes = [p for p in scene.items if p.item.kind.startswith("mesh:")]
+        floor = [p for p in meshes if p.position[2] == 0]
+        assert floor and len(meshes) > len(floor)
+        for placed in meshes:
+            vertices, (w, d, h) = _world_vertices(placed), placed.item.size
+            assert vertices[:, 2].min() == pytest.approx(placed.position[2])
+            assert vertices[:, 2].max() == pytest.approx(placed.position[2] + h)
+            x0, y0, x1, y1 = placed.footprint()
+            assert (vertices[:, :2] >= [x0 - 1e-9, y0 - 1e-9]).all()
+            assert (vertices[:, :2] <= [x1 + 1e-9, y1 + 1e-9]).all()
+            assert 0.5 <= max(w, d, h) <= 2.0 if placed in floor else max(w, d, h) <= 0.4
+
+
+def test_real_meshes_in_the_files_and_the_same_bytes_again(tmp_path):
+    folder = str(require_shared("assets", "object_meshes"))
+    tiny = dict(width=80, height=60, frames=20, frames_per_fragment=10)
+    config = SynthConfig(object_meshes=folder, **tiny)
+    first, again = tmp_path / "first" / "scene", tmp_path / "again" / "scene"
+    generate_scene(first, seed=3, config=config, index=1)
+    load_library.cache_clear()  # the second scene reads and simplifies the meshes again
+    generate_scene(again, seed=3, config=config, index=1)
+    assert _hashes(first) == _hashes(again)
+    info = json.loads((first / "scene.json").read_text())
+    assert info["config"]["object_meshes"] == folder
+    assert any(kind.startswith("mesh:") for kind in info["scene"]["objects"])
+    plain = tmp_path / "plain"
+    generate_dataset(plain, seed=3, config=SynthConfig(**tiny))
+    assert "object_meshes" not in json.loads((plain / "synth_config.json").read_text())["config"]
+    triangles = {name: len(o3d.io.read_triangle_mesh(str(path)).triangles) for name, path in
+                 (("meshes", first / "mesh.ply"),
+                  ("plain", next(plain.glob("synth-*")) / "mesh.ply"))}
+    assert triangles["meshes"] == info["scene"]["triangles"] > triangles["plain"]
+    with pytest.raises(ValueError, match="different config"):
+        generate_dataset(plain, seed=3, config=config, resume=True)
+
+
+def test_procedural_rooms_are_unchanged_without_meshes():
+    """The random draws without a mesh folder are those of the procedural generator."""
+    scene = build_scene(np.random.default_rng(0), "room")
+    assert scene.summary()["objects"] == {"books": 6, "box": 21, "cabinet": 1, "chair": 2,
+                                          "cylinder": 17, "plant": 1, "shelf": 1, "table": 2,
+                                          "table_lamp": 6}
+    assert scene.summary()["triangles"] == 3996

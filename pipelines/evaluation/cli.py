@@ -44,6 +44,9 @@ def trajectory_command(estimated: Path, ground_truth: Path, plot: Path | None,
     click.echo(f"ATE RMSE {summary['ate_rmse']:.4f} m over {summary['frames']} frames "
                f"(mean {summary['mean']:.4f}, median {summary['median']:.4f}, "
                f"max {summary['max']:.4f} m); plot: {plot}")
+    if summary["association"] == "order":
+        click.echo("note: no timestamps of the two files meet; their poses were associated by "
+                   "order (both hold the same number)", err=True)
     if output:
         write_json_atomic(output, {**summary, "per_frame_errors": result.errors.tolist(),
                                    "alignment": result.alignment.tolist()})

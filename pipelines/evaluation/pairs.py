@@ -30,6 +30,7 @@ from o3d_geotr.baselines import preprocess_fpfh
 from pipelines.io_formats import read_gt_info, read_gt_log
 from pipelines.reconstruction.backends import check_backend, geotransformer_model, register_global
 from pipelines.reconstruction.inputs import read_fragment
+from pipelines.reconstruction.config import ReconstructionConfig
 
 INLIER_DISTANCE = 0.1       # metres
 FMR_INLIER_RATIO = 0.05
@@ -86,12 +87,13 @@ def translation_error(estimate: np.ndarray, ground_truth: np.ndarray) -> float:
 
 
 def putative_correspondences(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
-                             config: Mapping[str, Any]) -> tuple[np.ndarray, np.ndarray]:
+                             voxel_size: float) -> tuple[np.ndarray, np.ndarray]:
     """Matched (source points, target points) an FPFH back-end's estimator starts from:
-    mutual nearest neighbours in FPFH space of the voxelised clouds (what RANSAC / FGR consume).
+    mutual nearest neighbours in FPFH space of the clouds voxelised at `voxel_size` (what
+    RANSAC / FGR consume).
     """
-    source_down, source_fpfh = preprocess_fpfh(source, config["voxel_size"])
-    target_down, target_fpfh = preprocess_fpfh(target, config["voxel_size"])
+    source_down, source_fpfh = preprocess_fpfh(source, voxel_size)
+    target_down, target_fpfh = preprocess_fpfh(target, voxel_size)
     source_features, target_features = source_fpfh.data.T, target_fpfh.data.T
     forward = cKDTree(target_features).query(source_features)[1]
     backward = cKDTree(source_features).query(target_features)[1]
@@ -101,7 +103,8 @@ def putative_correspondences(source: o3d.geometry.PointCloud, target: o3d.geomet
 
 
 def register_pair(backend: str, source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
-                  config: Mapping[str, Any]) -> tuple[np.ndarray, float, tuple[np.ndarray, np.ndarray]]:
+                  config: ReconstructionConfig
+                  ) -> tuple[np.ndarray, float, tuple[np.ndarray, np.ndarray]]:
     """(estimated source -> target transform, its wall time, putative correspondences).
 
     GeoTransformer's one `match` call gives both the transform and the correspondences
@@ -109,14 +112,15 @@ def register_pair(backend: str, source: o3d.geometry.PointCloud, target: o3d.geo
     apart, outside the timing."""
     start = time.perf_counter()
     if backend == "geotransformer":
-        match = geotransformer_model(config["geotransformer_weights"]).match(
-            source, target, seed=config["seed"])
+        match = geotransformer_model(config.registration.geotransformer_weights).match(
+            source, target, seed=config.registration.seed)
         seconds = time.perf_counter() - start
         return match.transformation, seconds, (np.asarray(match.source_points),
                                                np.asarray(match.target_points))
     estimate = np.asarray(register_global(backend, source, target, config).transformation)
     seconds = time.perf_counter() - start
-    return estimate, seconds, putative_correspondences(source, target, config)
+    return estimate, seconds, putative_correspondences(source, target,
+                                                       config.registration.voxel_size)
 
 
 def inlier_ratio(source_points: np.ndarray, target_points: np.ndarray,
@@ -163,7 +167,7 @@ def fragment_path(scene: Path, index: int, fragments_root: Path | None) -> Path:
                      "clouds are kept apart from the benchmark files")
 
 
-def evaluate_scene(scene: Path, backends: Sequence[str], config: Mapping[str, Any],
+def evaluate_scene(scene: Path, backends: Sequence[str], config: ReconstructionConfig,
                    fragments_root: Path | None = None) -> list[PairEvaluation]:
     """Register every gt.log pair of `scene` with every back-end."""
     poses = read_gt_log(scene / "gt.log").matrices
@@ -211,7 +215,7 @@ def summarize(results: Sequence[PairEvaluation]) -> dict[str, float]:
     }
 
 
-def evaluate_pairs(dataset: str | Path, backends: Sequence[str], config: Mapping[str, Any],
+def evaluate_pairs(dataset: str | Path, backends: Sequence[str], config: ReconstructionConfig,
                    fragments_root: str | Path | None = None) -> dict[str, Any]:
     """Per-scene and mean-over-scenes metrics for each back-end, plus every pair's record."""
     scenes = discover_scenes(dataset)

@@ -102,8 +102,7 @@ def _legacy(points: np.ndarray) -> o3d.geometry.PointCloud:
 
 def fpfh_inlier_ratio(pair: GroundTruthPair, voxel_size: float = CLASSICAL_VOXEL) -> float:
     """IR of FPFH's mutual nearest neighbours in feature space (RANSAC's putative matches)."""
-    matches = putative_correspondences(_legacy(pair.source), _legacy(pair.target),
-                                       {"voxel_size": voxel_size})
+    matches = putative_correspondences(_legacy(pair.source), _legacy(pair.target), voxel_size)
     return inlier_ratio(*matches, pair.transformation)
 
 

@@ -1,8 +1,11 @@
 """Absolute trajectory error: camera positions after a rigid (Umeyama/Horn) alignment.
 
-Poses are associated by timestamp (a Redwood .log's frame i has timestamp i / frame_rate);
-the rigid motion minimising the squared position error is found in closed form (Umeyama
-1991 without scale) and the ATE is the RMSE of the remaining position errors.
+Poses are associated by timestamp (a Redwood .log's frame i has timestamp i / frame_rate).
+When the timestamps do not meet (a .log estimate of a sequence whose true poses carry clock
+times, as TUM keyframe sets do) but both files hold the same number of poses, they are
+associated by order, and the summary says so. The rigid motion minimising the squared
+position error is found in closed form (Umeyama 1991 without scale) and the ATE is the RMSE
+of the remaining position errors.
 """
 from __future__ import annotations
 
@@ -78,15 +81,22 @@ def absolute_trajectory_error(estimated: Sequence[np.ndarray],
 
 def evaluate_trajectory_files(estimated: str | Path, ground_truth: str | Path,
                               frame_rate: float = 30.0) -> TrajectoryError:
-    """ATE of two trajectory files (Redwood .log or TUM), associated by timestamp."""
+    """ATE of two trajectory files (Redwood .log or TUM), associated by timestamp, or by
+    order when no timestamps meet and both hold the same number of poses."""
     est_stamps, est_poses = read_trajectory(estimated, frame_rate)
     gt_stamps, gt_poses = read_trajectory(ground_truth, frame_rate)
-    pairs = associate(est_stamps, gt_stamps)
+    pairs, association = associate(est_stamps, gt_stamps), "timestamp"
+    if len(pairs) < 3 and len(est_poses) == len(gt_poses) >= 3:
+        pairs, association = [(i, i) for i in range(len(est_poses))], "order"
     if len(pairs) < 3:
         raise ValueError(f"only {len(pairs)} poses of {estimated} match {ground_truth} in time "
-                         f"(within {MAX_TIME_DIFFERENCE} s); are they the same sequence?")
+                         f"(within {MAX_TIME_DIFFERENCE} s) and the files hold different numbers "
+                         f"of poses ({len(est_poses)}, {len(gt_poses)}); are they the same "
+                         "sequence? For .log files, --frame-rate sets the timestamps")
+    stamps = (est_stamps if association == "timestamp" else gt_stamps - gt_stamps[0])
     result = absolute_trajectory_error([est_poses[i] for i, _ in pairs],
                                        [gt_poses[j] for _, j in pairs],
-                                       est_stamps[[i for i, _ in pairs]])
-    result.summary.update({"estimated_poses": len(est_poses), "ground_truth_poses": len(gt_poses)})
+                                       stamps[[i for i, _ in pairs]])
+    result.summary.update({"estimated_poses": len(est_poses), "ground_truth_poses": len(gt_poses),
+                           "association": association})
     return result

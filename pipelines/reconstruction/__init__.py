@@ -28,7 +28,7 @@ Config keys and defaults: `DEFAULT_CONFIG` in `config.py`.
 """
 from .config import DEFAULT_CONFIG, load_config
 from .fragments import make_fragment, make_fragment_pose_graph
-from .frame_graph import optimize_frame_pose_graph, solve_frame_pose_graph
+from .frame_level import optimize_frame_pose_graph, solve_frame_pose_graph
 from .inputs import discover_input
 from .optimization import optimize_pose_graph
 from .pipeline import reconstruct

@@ -9,32 +9,33 @@ from __future__ import annotations
 
 import functools
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import open3d as o3d
 
 from o3d_geotr import baselines
 from o3d_geotr.api import DEFAULT_WEIGHTS
 
+from .config import ReconstructionConfig
 from .pair_cache import digest_of
 
 RegistrationResult = o3d.pipelines.registration.RegistrationResult
 
 
-def backend_settings(backend: str, config: Mapping[str, Any]) -> dict[str, Any]:
+def backend_settings(backend: str, config: ReconstructionConfig) -> dict[str, Any]:
     """The settings that determine a back-end's answer (part of the pair-cache key); for
     GeoTransformer the weight file's digest too, so updated weights or inference settings
     (a new package version, a re-export) are never answered from the cache."""
     if backend == "fpfh-ransac":
-        return {"voxel_size": config["voxel_size"], "seed": config["seed"],
-                "max_iteration": config["ransac_max_iteration"],
-                "confidence": config["ransac_confidence"]}
+        return {"voxel_size": config.registration.voxel_size, "seed": config.registration.seed,
+                "max_iteration": config.registration.ransac_max_iteration,
+                "confidence": config.registration.ransac_confidence}
     if backend == "fgr":
-        return {"voxel_size": config["voxel_size"], "seed": config["seed"]}
+        return {"voxel_size": config.registration.voxel_size, "seed": config.registration.seed}
     if backend == "kiss-matcher":
-        return {"voxel_size": config["voxel_size"]}
-    weights = config["geotransformer_weights"]
-    return {"weights": weights, "seed": config["seed"],
+        return {"voxel_size": config.registration.voxel_size}
+    weights = config.registration.geotransformer_weights
+    return {"weights": weights, "seed": config.registration.seed,
             "weights_digest": digest_of(Path(weights) if weights else DEFAULT_WEIGHTS)}
 
 
@@ -45,7 +46,7 @@ def geotransformer_model(weights: str) -> Any:
     return o3d_geotr.load_model(weights or None, config="3dmatch", device="cpu")
 
 
-def check_backend(backend: str, config: Mapping[str, Any]) -> None:
+def check_backend(backend: str, config: ReconstructionConfig) -> None:
     """Fail early (before hours of fragment making) if the back-end cannot run."""
     if backend == "kiss-matcher":
         try:
@@ -55,7 +56,7 @@ def check_backend(backend: str, config: Mapping[str, Any]) -> None:
                              "kiss-matcher (or pip install 'o3d_geotr[kiss]')") from None
     if backend == "geotransformer":
         try:
-            geotransformer_model(config["geotransformer_weights"])
+            geotransformer_model(config.registration.geotransformer_weights)
         except AttributeError:
             raise ValueError("this o3d_geotr has no GeoTransformer API (load_model); use "
                              "--backend fpfh-ransac or fgr") from None
@@ -66,19 +67,20 @@ def check_backend(backend: str, config: Mapping[str, Any]) -> None:
 
 def register_global(backend: str, source: o3d.geometry.PointCloud,
                     target: o3d.geometry.PointCloud,
-                    config: Mapping[str, Any]) -> RegistrationResult:
+                    config: ReconstructionConfig) -> RegistrationResult:
     """Register `source` onto `target` without an initial guess using `backend`."""
     if backend == "fpfh-ransac":
         return baselines.registration_fpfh_ransac(
-            source, target, voxel_size=config["voxel_size"],
-            max_iteration=config["ransac_max_iteration"],
-            confidence=config["ransac_confidence"], seed=config["seed"])
+            source, target, voxel_size=config.registration.voxel_size,
+            max_iteration=config.registration.ransac_max_iteration,
+            confidence=config.registration.ransac_confidence, seed=config.registration.seed)
     if backend == "fgr":
-        return baselines.registration_fgr(source, target, voxel_size=config["voxel_size"],
-                                          seed=config["seed"])
+        return baselines.registration_fgr(source, target, voxel_size=config.registration.voxel_size,
+                                          seed=config.registration.seed)
     if backend == "kiss-matcher":
-        return baselines.registration_kiss_matcher(source, target, voxel_size=config["voxel_size"])
+        return baselines.registration_kiss_matcher(source, target,
+                                                   voxel_size=config.registration.voxel_size)
     import o3d_geotr
     return o3d_geotr.registration_geotransformer(
-        source, target, model=geotransformer_model(config["geotransformer_weights"]),
-        seed=config["seed"])
+        source, target, model=geotransformer_model(config.registration.geotransformer_weights),
+        seed=config.registration.seed)

@@ -68,12 +68,14 @@ def reconstruct_command(input: Path | None, out: Path, config_path: Path | None,
         raise InputError(str(error)) from None
     registration = report["stages"]["registration"]
     resumed = [name for name, stage in report["stages"].items() if stage["resumed"]]
-    dropped = registration["fragments_dropped"]
+    not_placed = registration["fragments_not_placed"]
     click.echo(f"{report['input_kind']} input {source}: "
                f"{registration['pairs']} pairs, {registration['odometry_edges']} odometry "
                f"edges, {registration['backend']} edges {registration['loop_closures_kept']} "
                f"kept / {registration['loop_closures_rejected']} rejected; "
-               f"{len(dropped)} fragment(s) left out{': ' + ', '.join(dropped) if dropped else ''}"
-               f"; resumed: {', '.join(resumed) or 'nothing'}")
+               f"{len(not_placed)} fragment(s) not placed; "
+               f"resumed: {', '.join(resumed) or 'nothing'}")
+    for entry in not_placed:
+        click.echo(f"not placed: {entry['fragment']}: {entry['reason']}")
     click.echo(f"scene: {out / report['outputs']['mesh']}, {out / report['outputs']['glb']}, "
                f"{out / report['outputs']['trajectory_log']}; report: {out / REPORT}")

@@ -1,25 +1,25 @@
-"""Stage 1: fragments from an RGB-D sequence.
+"""Stage "fragments": fragments from an RGB-D sequence.
 
-Per fragment of `n_frames_per_fragment` frames: RGB-D odometry (checked by depth ICP and
-for degenerate directions, see `odometry.py`) between consecutive frames (started, with
-`odometry_init` "constant_velocity", from the previous pair's motion: a hand-held camera's
-motion changes little in 1/30 s, and in directions the depth leaves unconstrained that
-prior beats Open3D's identity: on the held-out L-shaped sequence the fragments' own error
-fell from 5.6 to 2.9 mm, BENCHMARKS.md session 14; the first pair of a fragment and the pair
-after a failure start from the identity) and between
-keyframes (every `n_keyframes_per_n_frame`-th frame, initialised from the odometry chain),
-a fragment pose graph optimised with line processes, and TSDF fusion of its frames
-(VoxelBlockGrid) into a coloured point cloud in the frame of its first camera.
+Per fragment of `n_frames_per_fragment` frames: checked RGB-D odometry (`odometry.py`)
+between consecutive frames and between keyframes (every `n_keyframes_per_n_frame`-th frame,
+started from the odometry chain), a fragment pose graph optimised with line processes, and
+TSDF fusion of its frames (VoxelBlockGrid) into a coloured point cloud in the frame of its
+first camera. With `odometry_init` "constant_velocity" a consecutive pair starts from the
+previous pair's motion (the identity for a fragment's first pair and after a failure): a
+hand-held camera's motion changes little in 1/30 s, and in directions the depth leaves
+unconstrained that prior beats Open3D's identity (docs/design.md, "Constant-velocity
+odometry start").
 """
 from __future__ import annotations
 
 import warnings
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import open3d as o3d
 
+from .config import ReconstructionConfig
 from .geometry_files import read_pose_graph, write_point_cloud, write_pose_graph
 from .information import pose_graph_information
 from .inputs import RGBDSequence, read_frame
@@ -41,7 +41,7 @@ def fragment_frame_ranges(n_frames: int, n_frames_per_fragment: int) -> list[ran
 
 
 def make_fragment_pose_graph(sequence: RGBDSequence, frames: range,
-                             config: Mapping[str, Any]) -> tuple[reg.PoseGraph, dict[str, int]]:
+                             config: ReconstructionConfig) -> tuple[reg.PoseGraph, dict[str, int]]:
     """Odometry chain plus keyframe loop closures; nodes are camera-to-fragment poses."""
     rgbd_odometry = CheckedOdometry(sequence, config)
     pose_graph = reg.PoseGraph()
@@ -50,7 +50,7 @@ def make_fragment_pose_graph(sequence: RGBDSequence, frames: range,
     failures = 0
     motion = np.identity(4)
     for local, frame in enumerate(frames[:-1]):
-        init = motion if config["odometry_init"] == "constant_velocity" else np.identity(4)
+        init = motion if config.odometry.odometry_init == "constant_velocity" else np.identity(4)
         success, transformation, information = rgbd_odometry(frame, frame + 1, init)
         if not success:
             failures += 1
@@ -60,7 +60,7 @@ def make_fragment_pose_graph(sequence: RGBDSequence, frames: range,
         pose_graph.nodes.append(reg.PoseGraphNode(np.linalg.inv(world_to_camera)))
         pose_graph.edges.append(reg.PoseGraphEdge(local, local + 1, transformation, information,
                                                   uncertain=False))
-    step = config["n_keyframes_per_n_frame"]
+    step = config.fragments.n_keyframes_per_n_frame
     keyframes = [local for local, frame in enumerate(frames) if frame % step == 0]
     for i, source in enumerate(keyframes):
         for target in keyframes[i + 1:]:
@@ -82,23 +82,24 @@ def make_fragment_pose_graph(sequence: RGBDSequence, frames: range,
 
 
 def boundary_odometry(rgbd_odometry: CheckedOdometry, fragment_graph: reg.PoseGraph,
-                      last: int, first: int, config: Mapping[str, Any]
+                      last: int, first: int, config: ReconstructionConfig
                       ) -> tuple[bool, np.ndarray, np.ndarray]:
     """Checked odometry from a fragment's last frame `last` to the next fragment's first
-    frame `first` (success, last -> first camera, information), started as stage 1 starts a
-    consecutive pair: from the fragment's last motion (`odometry_init` "constant_velocity";
-    the identity where that pair failed) or the identity. Stages 2 and 4c both link
-    consecutive fragments by it, so they get the same answer."""
+    frame `first` (success, last -> first camera, information), started as the "fragments"
+    stage starts a consecutive pair: from the fragment's last motion (`odometry_init`
+    "constant_velocity"; the identity where that pair failed) or the identity. The
+    "registration" and "frames" stages both link consecutive fragments by it, so they get the
+    same answer."""
     n = len(fragment_graph.nodes)
     motion = [np.asarray(edge.transformation) for edge in fragment_graph.edges
               if (edge.source_node_id, edge.target_node_id) == (n - 2, n - 1)]
-    init = (motion[0] if motion and config["odometry_init"] == "constant_velocity"
+    init = (motion[0] if motion and config.odometry.odometry_init == "constant_velocity"
             else np.identity(4))
     return rgbd_odometry(last, first, init)
 
 
 def integrate_frames(sequence: RGBDSequence, frames: range, poses: list[np.ndarray],
-                     config: Mapping[str, Any], volume: TSDFVolume,
+                     config: ReconstructionConfig, volume: TSDFVolume,
                      on_frame: Callable[[], None] = lambda: None) -> list[int]:
     """Fuse `frames` with camera-to-volume `poses` into `volume`; return the frames left
     out for having no depth within depth_max (`warn_frames_without_depth` names them)."""
@@ -124,22 +125,21 @@ def warn_frames_without_depth(sequence: RGBDSequence, frames: Sequence[int],
 
 
 def optimize_fragment_pose_graph(pose_graph: reg.PoseGraph,
-                                 config: Mapping[str, Any]) -> reg.PoseGraph:
-    """A fragment pose graph optimised with stage 1's settings (the input is not changed).
+                                 config: ReconstructionConfig) -> reg.PoseGraph:
+    """A fragment pose graph optimised with the "fragments" stage's settings (input unchanged).
 
     The edges hold target-side Hessians (RGB-D odometry, ICP), as Open3D's reconstruction
     system stores them; the optimiser weighs each edge by its Hessian in Open3D's residual
-    convention (`pose_graph_information`), as the frame-level graph does: on 30 held-out
-    fragments of 100 frames the fragments' own ATE fell 1.12 -> 1.09, 1.91 -> 1.87 and
-    1.05 -> 1.04 mm (BENCHMARKS.md, session 20). The result keeps the stored Hessians of the
-    edges the line process kept."""
+    convention (`pose_graph_information`), as the frame-level graph does, which bends the
+    fragments slightly less (docs/design.md, "Information in the pose graph's convention").
+    The result keeps the stored Hessians of the edges the line process kept."""
     converted = reg.PoseGraph(pose_graph)
     for edge in converted.edges:
         edge.information = pose_graph_information(np.asarray(edge.information),
                                                   np.asarray(edge.transformation))
-    optimized = optimize_pose_graph(converted, config["depth_diff_max"],
-                                    config["preference_loop_closure_odometry"],
-                                    config["edge_prune_threshold"])
+    optimized = optimize_pose_graph(converted, config.odometry.depth_diff_max,
+                                    config.fragments.preference_loop_closure_odometry,
+                                    config.optimization.edge_prune_threshold)
     originals = iter(pose_graph.edges)    # pruning keeps the order of the kept edges
     for edge in optimized.edges:
         original = next(e for e in originals if (e.source_node_id, e.target_node_id)
@@ -149,7 +149,7 @@ def optimize_fragment_pose_graph(pose_graph: reg.PoseGraph,
 
 
 def make_fragment(sequence: RGBDSequence, fragment_id: int, frames: range,
-                  config: Mapping[str, Any], out: Path,
+                  config: ReconstructionConfig, out: Path,
                   on_frame: Callable[[], None] = lambda: None) -> dict[str, Any]:
     """Write one fragment's raw and optimised pose graphs and its point cloud; return stats."""
     pose_graph, stats = make_fragment_pose_graph(sequence, frames, config)

@@ -3,10 +3,9 @@
 
 Divergence guard: ICP's result replaces `init` unless it fits worse by the truncated
 quadratic cost ICP minimises -- mean over source points of min(d, tau)^2, tau the finest
-correspondence distance -- which weighs inlier share and residual in one number. The
-earlier rule (fitness first, RMSE only on ties) called ICP diverged when it traded 0.15 % of
-fitness for a 20 % lower RMSE: on the demo it kept 25-27 mm-off starts where ICP had reached
-2 mm (BENCHMARKS.md, session 15).
+correspondence distance. That one number weighs inlier share and residual together, so a
+result that gives up a little fitness for a much lower residual counts as converged
+(docs/design.md, "ICP divergence guard").
 """
 from __future__ import annotations
 

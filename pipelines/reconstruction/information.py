@@ -5,19 +5,18 @@ correspondence pins all three translations, so an ICP edge between two views of 
 claims to know the slide along the wall as well as the distance to it, and the pose graph
 trusts that slide. ICP aligns by the point-to-plane residual n . (R p + t - q); its Hessian
 sum J^T J, J = [q x n, n] per correspondence (target point q, normal n; rotation first, as
-Open3D), is small exactly along such slides, so with it the other edges decide them.
-Held-out synthetic sequences, same fragments and edges (BENCHMARKS.md, session 10):
-multiway ATE fell 10-40 % for all three back-ends.
+Open3D), is small exactly along such slides, so with it the other edges decide them
+(docs/design.md, "Point-to-plane information").
 
 That Hessian is of a motion applied in the target's coordinates. Open3D's pose graph
 measures an edge's residual in the source's coordinates instead (the linearised
 T^-1 X_t^-1 X_s, checked in tests/test_information.py), so the Hessian re-expressed there,
 Ad(T)^T H Ad(T) (`pose_graph_information`), is what its optimiser should weigh. Open3D's
 reconstruction system passes H itself: harmless between nearby frames, not between
-fragments metres apart. Stored pose graphs hold H. The fragment-level stages optimise with
-it as Open3D does (the conversion there made the held-out L-shaped room 11-18 % worse and
-multi_room 13-30 % better, BENCHMARKS.md, session 18); stage 1's fragment optimisation and
-the frame-level graph (`frame_graph.py`) convert.
+fragments metres apart. Stored pose graphs hold H. The fragment-level pose graphs are
+optimised with H, as Open3D does; the "fragments" stage's fragment optimisation and the
+frame-level graph (`frame_level/graph.py`) weigh the re-expressed Hessian (docs/design.md,
+"Information in the pose graph's convention").
 """
 from __future__ import annotations
 

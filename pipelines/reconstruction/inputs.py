@@ -13,11 +13,14 @@ import re
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import open3d as o3d
 
+from pipelines.ply_files import check_ply_complete
+
+from .config import ReconstructionConfig
 from .depth_range import auto_depth_max, sample_frame_indices
 
 COLOR_FOLDERS = ("color", "image", "rgb")
@@ -142,12 +145,12 @@ def read_depth(path: Path) -> o3d.geometry.Image:
     return image
 
 
-def _read_intrinsic(root: Path, config: Mapping[str, Any]) -> tuple[
+def _read_intrinsic(root: Path, config: ReconstructionConfig) -> tuple[
         o3d.camera.PinholeCameraIntrinsic, str]:
-    path = Path(config["path_intrinsic"]) if config["path_intrinsic"] else (
+    path = Path(config.input.path_intrinsic) if config.input.path_intrinsic else (
         root / "camera_intrinsic.json")
     if not path.exists():
-        if config["path_intrinsic"]:
+        if config.input.path_intrinsic:
             raise ValueError(f"intrinsics file {path} (config path_intrinsic) does not exist")
         default = o3d.camera.PinholeCameraIntrinsicParameters.PrimeSenseDefault
         return o3d.camera.PinholeCameraIntrinsic(default), "PrimeSense default (640x480, f=525)"
@@ -179,15 +182,15 @@ def read_frame(sequence: RGBDSequence, index: int) -> tuple[o3d.geometry.Image,
 
 
 def _depth_max(depth_files: tuple[Path, ...], depth_scale: float,
-               config: Mapping[str, Any]) -> float:
+               config: ReconstructionConfig) -> float:
     """The config's depth_max, or for "auto" the one chosen from sampled frames."""
-    if config["depth_max"] != "auto":
-        return float(config["depth_max"])
+    if config.input.depth_max != "auto":
+        return float(config.input.depth_max)
     depths = [np.asarray(read_depth(depth_files[i])) / depth_scale
               for i in sample_frame_indices(len(depth_files))]
-    chosen = auto_depth_max(depths, config["depth_min"])
-    if config["depth_min"] >= chosen:
-        raise ValueError(f"depth_min {config['depth_min']} must be below depth_max (auto chose "
+    chosen = auto_depth_max(depths, config.input.depth_min)
+    if config.input.depth_min >= chosen:
+        raise ValueError(f"depth_min {config.input.depth_min} must be below depth_max (auto chose "
                          f"{chosen} m); lower depth_min or set depth_max")
     return chosen
 
@@ -216,7 +219,7 @@ def _check_depth_scale(sequence: RGBDSequence) -> None:
                       "of this view), within your sensor's reliable range", stacklevel=2)
 
 
-def discover_rgbd_sequence(root: str | Path, config: Mapping[str, Any]) -> RGBDSequence:
+def discover_rgbd_sequence(root: str | Path, config: ReconstructionConfig) -> RGBDSequence:
     """Find and validate the colour/depth pairs and intrinsics of an RGB-D folder."""
     root = Path(root)
     color_dir = next((root / name for name in COLOR_FOLDERS if (root / name).is_dir()), None)
@@ -230,7 +233,7 @@ def discover_rgbd_sequence(root: str | Path, config: Mapping[str, Any]) -> RGBDS
     for path in color_files + depth_files:
         _check_signature(path)
     intrinsic, source = _read_intrinsic(root, config)
-    depth_scale = float(config["depth_scale"])
+    depth_scale = float(config.input.depth_scale)
     sequence = RGBDSequence(root, color_files, depth_files, intrinsic, source, depth_scale,
                             _depth_max(depth_files, depth_scale, config))
     _check_depth_scale(sequence)
@@ -245,10 +248,12 @@ def discover_fragments(root: str | Path) -> FragmentSet:
         found = f"only {files[0]}" if files else "no *.ply file"
         raise ValueError(f"{root} holds {found}; multiway registration needs at least two "
                          "fragment point clouds")
+    for path in files:          # before anything is written: a cut-short file stops the run
+        check_ply_complete(path)
     return FragmentSet(root, tuple(files))
 
 
-def discover_input(root: str | Path, config: Mapping[str, Any]) -> RGBDSequence | FragmentSet:
+def discover_input(root: str | Path, config: ReconstructionConfig) -> RGBDSequence | FragmentSet:
     """Classify and validate INPUT as an RGB-D sequence or a fragment folder."""
     root = Path(root)
     if not root.is_dir():
@@ -264,7 +269,9 @@ def discover_input(root: str | Path, config: Mapping[str, Any]) -> RGBDSequence 
 
 
 def read_fragment(path: Path) -> o3d.geometry.PointCloud:
-    """Read a fragment point cloud; raise ValueError naming the file if it has no points."""
+    """Read a fragment point cloud; raise ValueError naming the file if it is cut short or
+    has no points."""
+    check_ply_complete(path)
     cloud = o3d.io.read_point_cloud(str(path))
     if cloud.is_empty():
         raise ValueError(f"{path} could not be read as a point cloud or has no points")

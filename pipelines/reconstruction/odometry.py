@@ -1,39 +1,33 @@
-"""Frame-to-frame odometry for stage 1: Open3D's hybrid RGB-D odometry, checked by depth ICP.
+"""Frame-to-frame odometry for the "fragments" stage: RGB-D odometry checked by depth ICP.
 
-On views dominated by large plain walls with quantised depth, the hybrid (photometric +
-geometric) odometry can slide 5-8 cm per frame for ~1 cm of true motion, even when started
-at the true motion (measured on the synthetic generator's sequences), and a fragment fused
-with such a chain is bent beyond repair by later stages. Point-to-plane ICP on the two depth
-clouds, started from the odometry estimate, is within ~0.6 cm there (2 cm voxels). So each
-odometry result is refined by that ICP. Where the two disagree by more than
-`odometry_icp_max_deviation`, colour referees (`photometric.py`): the ICP result (and its
-geometric information matrix) replaces the odometry result only if its photometric residual
-is not higher, since ICP slides too where the depth leaves a motion weakly held: on three
-held-out sequences (2997 consecutive pairs, `bench/odometry_check.py`) the two disagreed on
-64 pairs, ICP by up to 9 cm, and colour picked the better one on 56 of them. Where they
+On views dominated by large plain walls with quantised depth, Open3D's hybrid (photometric +
+geometric) odometry can slide centimetres per frame even when started at the true motion,
+and a fragment fused with such a chain is bent beyond repair by later stages; point-to-plane
+ICP on the two depth clouds, started from the odometry result, stays much closer there. So
+each odometry result is checked by that ICP. Where the two disagree by more than
+`odometry_icp_max_deviation`, colour referees (`photometric.py`), since ICP slides too where
+the depth holds a motion weakly: the ICP result (and its geometric information matrix)
+replaces the odometry result only if its photometric residual is not higher. Where they
 agree the odometry result is kept (it also uses colour).
-Last, in motion directions the depth geometry does not constrain (point-to-plane information
-per correspondence below `odometry_degenerate_eigenvalue`, see `degeneracy.py`), a plain wall
-lets both estimates slide. Every result keeps only a small share of its information along
-such directions (`odometry_weak_information_share`), so in the fragment pose graph the edges
-that do see them decide there. Where two or more are weak (degenerate), a result between
-consecutive frames takes the initial motion there. A keyframe loop closure (started from the
-odometry chain, no motion prior) with any weak direction is dropped: a slid one that the line
-process cannot tell from a true one pulls the whole fragment, and its other directions are
-no better verified (held-out wrong loop closures erred along their second weakest direction
-too, see `degeneracy.py`). Where the two depth clouds, placed by the chain, already leave a
-direction weak, the loop closure is dropped before its odometry runs: of the held-out
-sequences' 5700 keyframe pairs, 1701 of the 1714 dropped ones were weak at their start
-already, and 10 of the 3986 kept ones (without those the fragments' own ATE moved by at
-most 0.02 mm), so 30 % of the keyframe pairs skip odometry (BENCHMARKS.md, session 20).
+
+In motion directions the depth does not constrain (`degeneracy.py`) every result keeps only
+`odometry_weak_information_share` of its information, so that in the fragment pose graph the
+edges that do see them decide there; where two or more are weak (degenerate), a result
+between consecutive frames takes the initial motion there. A keyframe loop closure (started
+from the odometry chain, no motion prior) with any weak direction is dropped: the line
+process cannot tell a slid one from a true one, and its other directions are no better
+verified. Its weak directions are checked first with the two depth clouds placed by the
+chain, which drops most such loop closures before their odometry runs. Figures:
+docs/design.md, "Odometry check by depth ICP" and "Degenerate odometry".
 """
 from __future__ import annotations
 
-from typing import Any, Callable, Mapping
+from typing import Any, Callable
 
 import numpy as np
 import open3d as o3d
 
+from .config import ReconstructionConfig
 from ..evaluation.pairs import rotation_error_degrees, translation_error
 from .degeneracy import (down_weight_weak_directions, is_degenerate,
                          keep_initial_in_weak_directions, point_to_plane_information,
@@ -45,8 +39,8 @@ from .photometric import photometric_residual
 reg = o3d.pipelines.registration
 odometry = o3d.pipelines.odometry
 
-# Depth clouds for the check: voxel (metres), normal radius and ICP distance in voxels.
-# 2 cm beat 1 cm on the plain-wall sequence (30 frames: mean error 6.0 vs 7.8 mm, half the time).
+# Depth clouds for the check: voxel (metres), normal radius and ICP distance in voxels
+# (2 cm: more accurate and faster than 1 cm; docs/design.md, "Odometry check by depth ICP").
 CHECK_VOXEL = 0.02
 NORMAL_RADIUS_VOXELS = 3
 ICP_DISTANCE_VOXELS = 2.5
@@ -92,9 +86,10 @@ def _cached(cache: dict[int, Any], index: int, size: int, make: Callable[[], Any
     return value
 
 
-def image_cache_size(config: Mapping[str, Any]) -> int:
+def image_cache_size(config: ReconstructionConfig) -> int:
     """RGB-D images to keep: all of a fragment's keyframes and a consecutive pair."""
-    keyframes = -(-int(config["n_frames_per_fragment"]) // int(config["n_keyframes_per_n_frame"]))
+    fragments = config.fragments
+    keyframes = -(-int(fragments.n_frames_per_fragment) // int(fragments.n_keyframes_per_n_frame))
     return max(IMAGE_CACHE_SIZE, keyframes + 2)
 
 
@@ -105,15 +100,14 @@ def transform_deviation(a: np.ndarray, b: np.ndarray, radius: float = 1.0) -> fl
 
 
 def hybrid_rgbd_odometry(source: o3d.geometry.RGBDImage, target: o3d.geometry.RGBDImage,
-                         sequence: RGBDSequence, init: np.ndarray, config: Mapping[str, Any]
+                         sequence: RGBDSequence, init: np.ndarray, config: ReconstructionConfig
                          ) -> tuple[bool, np.ndarray, np.ndarray]:
     """Open3D's hybrid RGB-D odometry of two frames of `sequence` (`read_rgbd_image`):
     (success, source -> target, information). A non-finite result is a failure (identity,
     identity information): Open3D 0.20 reports success with an all-NaN transformation on
-    some pairs (held-out l_shape frames 320 -> 390, depth_max 3.44 m, started from the
-    odometry chain)."""
-    option = odometry.OdometryOption(depth_diff_max=config["depth_diff_max"],
-                                     depth_min=config["depth_min"],
+    some pairs (docs/design.md, "Odometry check by depth ICP")."""
+    option = odometry.OdometryOption(depth_diff_max=config.odometry.depth_diff_max,
+                                     depth_min=config.input.depth_min,
                                      depth_max=sequence.depth_max)
     success, transformation, information = odometry.compute_rgbd_odometry(
         source, target, sequence.intrinsic, init,
@@ -127,7 +121,7 @@ def hybrid_rgbd_odometry(source: o3d.geometry.RGBDImage, target: o3d.geometry.RG
 class CheckedOdometry:
     """Odometry between frames of one sequence, with depth clouds kept for reuse."""
 
-    def __init__(self, sequence: RGBDSequence, config: Mapping[str, Any]):
+    def __init__(self, sequence: RGBDSequence, config: ReconstructionConfig):
         self.sequence, self.config = sequence, config
         self._clouds: dict[int, o3d.geometry.PointCloud] = {}
         self._images: dict[int, o3d.geometry.RGBDImage] = {}
@@ -177,13 +171,13 @@ class CheckedOdometry:
                 transformation = keep_initial_in_weak_directions(transformation, init, weak)
                 self.degenerate += 1
             information = down_weight_weak_directions(
-                information, weak, self.config["odometry_weak_information_share"])
+                information, weak, self.config.odometry.odometry_weak_information_share)
         return success, quantize_transform(transformation), quantize_information(information)
 
     def _icp_checked(self, source: int, target: int, transformation: np.ndarray,
                      information: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The depth ICP result and its information where it disagrees with odometry."""
-        max_deviation = self.config["odometry_icp_max_deviation"]
+        max_deviation = self.config.odometry.odometry_icp_max_deviation
         if max_deviation == 0:
             return transformation, information
         refined = self.depth_icp(source, target, transformation)
@@ -212,7 +206,7 @@ class CheckedOdometry:
         to ICP, as on images without texture)."""
         residual = [photometric_residual(self._image(source), self._image(target),
                                          self.sequence.intrinsic, candidate,
-                                         self.config["depth_diff_max"])
+                                         self.config.odometry.depth_diff_max)
                     for candidate in (odometry_result, icp_result)]
         return residual[0] < residual[1]
 
@@ -220,7 +214,7 @@ class CheckedOdometry:
                          ) -> np.ndarray:
         """Motion directions the depth clouds do not constrain at `transformation` (6 x k,
         k >= 0)."""
-        min_eigenvalue = self.config["odometry_degenerate_eigenvalue"]
+        min_eigenvalue = self.config.odometry.odometry_degenerate_eigenvalue
         if min_eigenvalue == 0:
             return np.zeros((6, 0))
         information = point_to_plane_information(self._cloud(source), self._cloud(target),

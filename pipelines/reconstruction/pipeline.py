@@ -1,20 +1,23 @@
-"""The multiway reconstruction pipeline: `reconstruct(input, out, config)` and its stages.
+"""The multiway reconstruction pipeline: `reconstruct(input, out, config)` and its stages,
+in order:
 
-1. fragments     (RGB-D input only) odometry, fragment pose graphs, TSDF fragments
-2. registration  odometry edges + loop closures by the back-end, weak edges rejected
-3. optimization  global LM optimisation with line processes
-4. refinement    multi-scale (coloured) ICP of every kept edge (and, with
-                 `discover_loop_closures`, of the pairs the optimised poses overlap), second
-                 optimisation
-   frames        (RGB-D input, `frame_level_optimization`) a frame-level pose graph in
-                 which fragments bend where the fragment edges say so, those edges then
-                 checked frame by frame and the graph solved again (`frame_graph.py`)
-5. scene         all frames fused with the final poses; mesh, points, .glb, trajectories
+- fragments     (RGB-D input only) odometry, fragment pose graphs, TSDF fragments
+- registration  odometry edges + loop closures by the back-end, weak edges rejected
+- optimization  global LM optimisation with line processes
+- refinement    multi-scale (coloured) ICP of every kept edge (and, with
+                `discover_loop_closures`, of the pairs the optimised poses overlap), second
+                optimisation
+- frames        (RGB-D input, `frame_level_optimization`) a frame-level pose graph in which
+                fragments bend where the fragment edges say so, those edges then checked
+                frame by frame and the graph solved again (`frame_level/`)
+- scene         all frames fused with the final poses; mesh, points, .glb, trajectories
+- preview       scene/preview.png, an offscreen render of the scene
 Each stage resumes from what an interrupted run finished (see `state.py`, `pair_cache.py`).
 """
 from __future__ import annotations
 
 import time
+import warnings
 from concurrent.futures import as_completed
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -25,18 +28,19 @@ from tqdm import tqdm
 
 from ..atomic import write_json_atomic
 from .backends import check_backend
-from .config import read_config_file, unused_open3d_keys, validate_config
+from .config import STAGE_SETTINGS, ReconstructionConfig, read_config_file, unused_open3d_keys
 from .fragments import (FRAGMENT_POINT_CLOUD, FRAGMENT_POSE_GRAPH_OPTIMIZED,
                         boundary_odometry, fragment_frame_ranges, fragment_poses,
                         make_fragment, warn_frames_without_depth)
-from .frame_graph import FrameLevelSolution, solve_frame_pose_graph
+from .frame_level import FrameLevelSolution, solve_frame_pose_graph
 from .geometry_files import read_pose_graph, write_pose_graph
 from .inputs import FragmentSet, RGBDSequence, discover_input, read_fragment
 from .odometry import CheckedOdometry
 from .optimization import count_loop_closures, optimize_pose_graph
 from .pair_cache import PairCache, digest_of
+from .preview import SCENE_PREVIEW, write_preview
 from .refinement import discover_loop_closures, refine_pose_graph
-from .registration import register_fragments
+from .registration import not_placed_reasons, register_fragments
 from .scene import (SCENE_GLB, SCENE_MESH, SCENE_POINTS, TRAJECTORY_LOG, TRAJECTORY_TUM,
                     compose_frame_poses, integrate_scene, merge_fragments)
 from .state import RunState, check_out_folder, remove_stale_temporaries, stage_key
@@ -53,43 +57,15 @@ PAIR_CACHE = "cache/pairs"
 # Part of every stage key: bumped when a stage's results change for the same settings
 # (a stage's key chains into all later stages, so those are redone too).
 PIPELINE_VERSION = "2"
-# fragments 6: the fragment optimisation weighs edges in Open3D's residual convention (5:
-# keyframe loop closures with a weak direction dropped); registration 6: the odometry edge
-# between fragments starts as stage 1's consecutive pairs (5: ICP guard rule); frames 3: the
-# fragments' own edges in Open3D's residual convention (2: the sparse solver, converged);
-# frames 4: fragment edges checked by frame pairs, a second pass (5: pairs under
-# FRAME_PAIR_SPACING frames apart in time left to the odometry; "no depth" verdict; 6: such
-# pairs passed over while the frames are chosen).
+# Per stage, bumped when that stage's results change for the same settings, so that runs made
+# before resume from the stage before it.
 STAGE_VERSIONS = {"fragments": 6, "registration": 6, "frames": 6}
-
-# The config keys each stage's result depends on (its resume key hashes them).
-STAGE_SETTINGS = {
-    "fragments": ("depth_scale", "depth_min", "depth_max", "depth_diff_max", "odometry_init",
-                  "odometry_icp_max_deviation", "odometry_degenerate_eigenvalue",
-                  "odometry_weak_information_share",
-                  "n_frames_per_fragment", "n_keyframes_per_n_frame", "tsdf_cubic_size",
-                  "sdf_trunc", "block_count", "preference_loop_closure_odometry",
-                  "edge_prune_threshold"),
-    "registration": ("voxel_size", "global_registration", "geotransformer_weights",
-                     "min_overlap_ratio", "ransac_max_iteration", "ransac_confidence", "seed",
-                     "icp_method"),
-    "optimization": ("voxel_size", "preference_loop_closure_registration",
-                     "edge_prune_threshold"),
-    "refinement": ("voxel_size", "icp_method", "preference_loop_closure_registration",
-                   "edge_prune_threshold", "min_overlap_ratio", "discover_loop_closures"),
-    "frames": ("voxel_size", "depth_min", "depth_max", "depth_diff_max", "odometry_init",
-               "odometry_icp_max_deviation", "odometry_degenerate_eigenvalue",
-               "odometry_weak_information_share"),
-    "scene": ("tsdf_cubic_size", "sdf_trunc", "block_count", "depth_max", "depth_scale",
-              "frame_rate", "frame_level_optimization"),
-}
-
 
 class _Run:
     """State shared by the stages of one `reconstruct` call."""
 
     def __init__(self, source: RGBDSequence | FragmentSet, out: Path,
-                 config: Mapping[str, Any], progress: bool):
+                 config: ReconstructionConfig, progress: bool):
         self.source, self.out, self.config, self.progress = source, out, config, progress
         self.state = RunState(out)
         self.cache = PairCache(out / PAIR_CACHE)
@@ -122,7 +98,8 @@ class _Run:
     def fragment_paths(self) -> list[Path]:
         if isinstance(self.source, FragmentSet):
             return list(self.source.files)
-        n = len(fragment_frame_ranges(len(self.source), self.config["n_frames_per_fragment"]))
+        n = len(fragment_frame_ranges(len(self.source),
+                                      self.config.fragments.n_frames_per_fragment))
         return [self.out / FRAGMENT_POINT_CLOUD.format(i) for i in range(n)]
 
     @property
@@ -146,9 +123,10 @@ def _input_fingerprint(source: RGBDSequence | FragmentSet) -> dict[str, Any]:
 
 
 def make_fragments(run: _Run) -> dict[str, Any]:
-    """Stage 1: one fragment per `n_frames_per_fragment` frames, each resumable on its own."""
+    """Stage "fragments": one fragment per `n_frames_per_fragment` frames, each resumable on
+    its own."""
     sequence, config = run.source, run.config
-    ranges = fragment_frame_ranges(len(sequence), config["n_frames_per_fragment"])
+    ranges = fragment_frame_ranges(len(sequence), config.fragments.n_frames_per_fragment)
     stats: dict[int, dict[str, Any]] = {}
     pending = []
     with run.bar("fragments", len(sequence)) as bar:
@@ -162,7 +140,7 @@ def make_fragments(run: _Run) -> dict[str, Any]:
             else:
                 stats[fragment_id] = done
                 bar.update(len(frames))
-        workers = worker_count(len(pending)) if config["python_multi_threading"] else 1
+        workers = worker_count(len(pending)) if config.fragments.python_multi_threading else 1
 
         def finish(fragment_id: int, key: str, done: dict[str, Any]) -> None:
             run.state.mark(f"fragment_{fragment_id:03d}", key, done)
@@ -174,7 +152,7 @@ def make_fragments(run: _Run) -> dict[str, Any]:
         else:
             with process_pool(workers) as pool:
                 futures = {pool.submit(_make_fragment_in_worker, sequence, fragment_id, frames,
-                                       dict(config), run.out): (fragment_id, frames, key)
+                                       config, run.out): (fragment_id, frames, key)
                            for fragment_id, frames, key in pending}
                 for future in as_completed(futures):
                     fragment_id, frames, key = futures[future]
@@ -205,7 +183,7 @@ def _make_fragment_in_worker(*args: Any) -> dict[str, Any]:
 def _odometry_between_fragments(run: _Run) -> Callable[[int], np.ndarray]:
     """Initial guess s -> s+1: `boundary_odometry` from fragment s's last frame to s+1's
     first frame."""
-    ranges = fragment_frame_ranges(len(run.source), run.config["n_frames_per_fragment"])
+    ranges = fragment_frame_ranges(len(run.source), run.config.fragments.n_frames_per_fragment)
     rgbd_odometry = CheckedOdometry(run.source, run.config)
 
     def init(s: int) -> np.ndarray:
@@ -219,7 +197,8 @@ def _odometry_between_fragments(run: _Run) -> Callable[[int], np.ndarray]:
 
 
 def register(run: _Run) -> dict[str, Any]:
-    """Stage 2: the global pose graph from odometry edges and accepted loop closures."""
+    """Stage "registration": the global pose graph from odometry edges and accepted loop
+    closures."""
     n = len(run.fragment_paths)
     odometry_init = _odometry_between_fragments(run) if isinstance(run.source,
                                                                    RGBDSequence) else None
@@ -229,27 +208,32 @@ def register(run: _Run) -> dict[str, Any]:
                                                       lambda: bar.update())
     write_pose_graph(run.out / GLOBAL_POSE_GRAPH, pose_graph)
     loops = [e for e in edges if e["kind"] != "odometry"]
-    return {"backend": run.config["global_registration"], "pairs": len(edges),
+    return {"backend": run.config.registration.global_registration, "pairs": len(edges),
             "fragments_in_graph": nodes,
-            "fragments_dropped": [str(run.fragment_paths[i]) for i in range(n)
-                                  if i not in nodes],
+            "fragments_not_placed": [{"fragment": str(run.fragment_paths[i]), "reason": reason}
+                                     for i, reason in not_placed_reasons(n, nodes,
+                                                                         edges).items()],
             "odometry_edges": len(edges) - len(loops),
             "loop_closure_candidates": len(loops),
             "loop_closures_kept": sum(e["kept"] for e in loops),
             "loop_closures_rejected": sum(not e["kept"] for e in loops),
             "edges": [{"source": e["source"], "target": e["target"], "kind": e["kind"],
                        "kept": e["kept"], "reason": e["reason"],
-                       "overlap": e.get("overlap"), "fitness": e.get("fitness")}
+                       "overlap": e.get("overlap"), "fitness": e.get("fitness"),
+                       "inlier_rmse": e.get("inlier_rmse"),
+                       "weakest_direction": e.get("weakest_direction"),
+                       "seconds": e.get("seconds")}
                       for e in edges]}
 
 
 def optimize_global_pose_graph(graph: o3d.pipelines.registration.PoseGraph,
-                               config: Mapping[str, Any]
+                               config: ReconstructionConfig
                                ) -> o3d.pipelines.registration.PoseGraph:
-    """A global (fragment-level) pose graph optimised with the settings of stages 3 and 4."""
-    return optimize_pose_graph(graph, 1.4 * config["voxel_size"],
-                               config["preference_loop_closure_registration"],
-                               config["edge_prune_threshold"])
+    """A global (fragment-level) pose graph optimised with the "optimization" settings (the
+    "refinement" stage's second optimisation uses them too)."""
+    return optimize_pose_graph(graph, 1.4 * config.registration.voxel_size,
+                               config.optimization.preference_loop_closure_registration,
+                               config.optimization.edge_prune_threshold)
 
 
 def _optimize(run: _Run, source: str, target: str) -> dict[str, Any]:
@@ -261,12 +245,12 @@ def _optimize(run: _Run, source: str, target: str) -> dict[str, Any]:
 
 
 def refine(run: _Run) -> dict[str, Any]:
-    """Stage 4a-b: multi-scale ICP per kept edge (and per discovered loop closure, when
+    """Stage "refinement": multi-scale ICP per kept edge (and per discovered loop closure, when
     configured), then the second optimisation."""
     optimized = read_pose_graph(run.out / GLOBAL_POSE_GRAPH_OPTIMIZED)
     clouds = [run.clouds[i] for i in run.graph_nodes]
     discovered = (discover_loop_closures(clouds, optimized, run.config)
-                  if run.config["discover_loop_closures"] else [])
+                  if run.config.refinement.discover_loop_closures else [])
     with run.bar("refinement", len(optimized.edges) + len(discovered)) as bar:
         refined, diverged = refine_pose_graph([run.fragment_paths[i] for i in run.graph_nodes],
                                               clouds, optimized, run.config, run.cache,
@@ -280,24 +264,24 @@ def refine(run: _Run) -> dict[str, Any]:
 
 def _frame_level(run: _Run) -> bool:
     """Whether the frames stage runs: RGB-D input, and enabled."""
-    return isinstance(run.source, RGBDSequence) and run.config["frame_level_optimization"]
+    return isinstance(run.source, RGBDSequence) and run.config.frames.frame_level_optimization
 
 
-def run_frame_pose_graph(out: Path, sequence: RGBDSequence, config: Mapping[str, Any],
+def run_frame_pose_graph(out: Path, sequence: RGBDSequence, config: ReconstructionConfig,
                          nodes: Sequence[int], final: o3d.pipelines.registration.PoseGraph,
                          clouds: Sequence[o3d.geometry.PointCloud]
                          ) -> tuple[FrameLevelSolution, list[o3d.pipelines.registration.PoseGraph]]:
-    """Stage 4c for run folder `out`: from the final fragment-level graph `final`, whose
+    """The "frames" stage for run folder `out`: from the final fragment-level graph `final`, whose
     nodes are fragments `nodes` (point clouds `clouds`, in node order), and those fragments'
     stored optimised graphs. Also returns the fragment graphs."""
     inner = [read_pose_graph(out / FRAGMENT_POSE_GRAPH_OPTIMIZED.format(i)) for i in nodes]
-    ranges = fragment_frame_ranges(len(sequence), config["n_frames_per_fragment"])
+    ranges = fragment_frame_ranges(len(sequence), config.fragments.n_frames_per_fragment)
     return solve_frame_pose_graph(inner, final, clouds, sequence, [ranges[i] for i in nodes],
                                   config), inner
 
 
 def optimize_frames(run: _Run) -> dict[str, Any]:
-    """Stage 4c: the frame-level pose graph from the final fragment-level graph, optimised."""
+    """Stage "frames": the frame-level pose graph from the final fragment-level graph, optimised."""
     final = read_pose_graph(run.out / REFINED_POSE_GRAPH_OPTIMIZED)
     solution, inner = run_frame_pose_graph(run.out, run.source, run.config, run.graph_nodes,
                                            final, [run.clouds[i] for i in run.graph_nodes])
@@ -320,7 +304,7 @@ def optimize_frames(run: _Run) -> dict[str, Any]:
 
 
 def integrate(run: _Run) -> dict[str, Any]:
-    """Stage 5: the scene from the final frame poses (fragment poses for fragment input)."""
+    """Stage "scene": the scene from the final frame poses (fragment poses for fragment input)."""
     final = read_pose_graph(run.out / REFINED_POSE_GRAPH_OPTIMIZED)
     fragment_world = [np.asarray(node.pose) for node in final.nodes]
     if isinstance(run.source, FragmentSet):
@@ -336,24 +320,37 @@ def integrate(run: _Run) -> dict[str, Any]:
         return integrate_scene(run.source, poses, run.config, run.out, lambda: bar.update())
 
 
+def preview(run: _Run) -> dict[str, Any]:
+    """Stage "preview": scene/preview.png; a machine that cannot render loses only the picture."""
+    reason = write_preview(run.out / SCENE_MESH, run.out / SCENE_PREVIEW)
+    if reason is not None:
+        warnings.warn(f"{SCENE_PREVIEW} not written: {reason}", stacklevel=2)
+        return {"written": False, "reason": reason}
+    return {"written": True}
+
+
 def reconstruct(input: str | Path, out: str | Path,
-                config: Mapping[str, Any] | str | Path | None = None,
+                config: ReconstructionConfig | Mapping[str, Any] | str | Path | None = None,
                 progress: bool = False) -> dict[str, Any]:
     """Reconstruct INPUT (RGB-D folder or fragment folder) into OUT; return the report.
 
-    `config` is a dict of reconstruction-system keys, a JSON file, or None for the defaults.
-    Rerunning with the same arguments after an interruption resumes where it stopped.
+    `config` is a `ReconstructionConfig`, a dict of Open3D reconstruction-system keys, a JSON
+    file of them, or None for the defaults. Rerunning with the same arguments after an
+    interruption resumes where it stopped.
     """
-    raw = read_config_file(config) if isinstance(config, (str, Path)) else dict(config or {})
-    settings = validate_config(raw)
+    if isinstance(config, ReconstructionConfig):
+        raw, settings = config.to_open3d(), config
+    else:
+        raw = read_config_file(config) if isinstance(config, (str, Path)) else dict(config or {})
+        settings = ReconstructionConfig.from_open3d(raw)
     out = Path(out)
     check_out_folder(out)
     source = discover_input(input, settings)
     depth_max_auto = None                  # fragment folders read no depth
     if isinstance(source, RGBDSequence):   # the stage keys and the report hold the metres used
-        depth_max_auto = settings["depth_max"] == "auto"
-        settings["depth_max"] = source.depth_max
-    check_backend(settings["global_registration"], settings)
+        depth_max_auto = settings.input.depth_max == "auto"
+        settings = settings.replace(depth_max=source.depth_max)
+    check_backend(settings.registration.global_registration, settings)
     run = _Run(source, out, settings, progress)
     stale = remove_stale_temporaries(out) if out.is_dir() else 0
     run.state.claim()
@@ -368,15 +365,17 @@ def reconstruct(input: str | Path, out: str | Path,
             run.stage("frames", [FRAME_POSE_GRAPH_OPTIMIZED], lambda: optimize_frames(run))
         run.stage("scene", [SCENE_MESH, SCENE_POINTS, SCENE_GLB, TRAJECTORY_LOG,
                             TRAJECTORY_TUM], lambda: integrate(run))
+        run.stage("preview", [SCENE_PREVIEW], lambda: preview(run))
     run.report.update({
         "input": str(Path(input)), "input_kind": "rgbd" if isinstance(source, RGBDSequence)
-        else "fragments", "config": settings, "depth_max_auto": depth_max_auto,
+        else "fragments", "config": settings.to_open3d(), "depth_max_auto": depth_max_auto,
         "ignored_config_keys": unused_open3d_keys(raw),
         "intrinsic": getattr(source, "intrinsic_source", None),
         "stale_temporary_files_removed": stale,
         "frame_level_optimization_used": _frame_level(run),
         "outputs": {"mesh": SCENE_MESH, "points": SCENE_POINTS, "glb": SCENE_GLB,
-                    "trajectory_log": TRAJECTORY_LOG, "trajectory_tum": TRAJECTORY_TUM,
+                    "preview": SCENE_PREVIEW, "trajectory_log": TRAJECTORY_LOG,
+                    "trajectory_tum": TRAJECTORY_TUM,
                     "pose_graphs": [GLOBAL_POSE_GRAPH, GLOBAL_POSE_GRAPH_OPTIMIZED,
                                     REFINED_POSE_GRAPH, REFINED_POSE_GRAPH_OPTIMIZED]
                     + ([FRAME_POSE_GRAPH, FRAME_POSE_GRAPH_OPTIMIZED]

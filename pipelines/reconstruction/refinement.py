@@ -1,23 +1,23 @@
-"""Stage 3b: refinement of every kept edge by multi-scale ICP from the optimised poses.
+"""Stage "refinement": refinement of every kept edge by multi-scale ICP from the optimised poses.
 
 Scales voxel_size, /2, /4 with 50, 30, 14 iterations (Open3D's reconstruction system);
 coloured ICP where both fragments have colour. With `discover_loop_closures`, pairs without
 an edge whose fragments overlap by at least `min_overlap_ratio` once placed by the optimised
 poses -- loop closures the back-end missed, or got wrong and the line process pruned -- are
-registered by the same ICP from the optimised poses, as uncertain edges. Off by default:
-since the ICP guard's fix (session 15) it makes most held-out runs worse (fgr on the L-shaped
-room 5.59 -> 6.85 mm), as the extra edges are rigid fits to fragments bent inside
-(BENCHMARKS.md, session 15). The refined graph keeps the optimised node poses as its starting
-point and is optimised a second time.
+registered by the same ICP from the optimised poses, as uncertain edges. That is off by
+default: the extra edges are rigid fits to fragments bent inside, and they make most held-out
+runs worse (docs/design.md, "Loop-closure discovery"). The refined graph keeps the optimised
+node poses as its starting point and is optimised a second time.
 """
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import open3d as o3d
 
+from .config import ReconstructionConfig
 from .icp import ICP_RULES, multiscale_icp
 from .optimization import relative_pose
 from .pair_cache import PairCache
@@ -28,10 +28,10 @@ REFINE_ITERATIONS = [50, 30, 14]
 
 
 def discover_loop_closures(clouds: Sequence[o3d.geometry.PointCloud], optimized: reg.PoseGraph,
-                           config: Mapping[str, Any]) -> list[tuple[int, int]]:
+                           config: ReconstructionConfig) -> list[tuple[int, int]]:
     """Node pairs (s < t) without an edge in `optimized` whose clouds, placed by its poses,
     overlap by at least `min_overlap_ratio` (the weak-edge rule's measure)."""
-    voxel = config["voxel_size"]
+    voxel = config.registration.voxel_size
     verification = verification_clouds(clouds, voxel)
     linked = {(min(e.source_node_id, e.target_node_id), max(e.source_node_id, e.target_node_id))
               for e in optimized.edges}
@@ -42,25 +42,25 @@ def discover_loop_closures(clouds: Sequence[o3d.geometry.PointCloud], optimized:
                 continue
             _, overlap = verify_pair(verification[s], verification[t],
                                      relative_pose(optimized, s, t), voxel)
-            if overlap >= config["min_overlap_ratio"]:
+            if overlap >= config.registration.min_overlap_ratio:
                 found.append((s, t))
     return found
 
 
 def refine_pose_graph(paths: Sequence[Path], clouds: Sequence[o3d.geometry.PointCloud],
-                      optimized: reg.PoseGraph, config: Mapping[str, Any], cache: PairCache,
+                      optimized: reg.PoseGraph, config: ReconstructionConfig, cache: PairCache,
                       discovered: Sequence[tuple[int, int]] = (),
                       on_edge: Callable[[], None] = lambda: None) -> tuple[reg.PoseGraph, int]:
-    """Re-register each edge of `optimized`, and each `discovered` pair (new uncertain edges,
-    see `discover_loop_closures`), by ICP from the optimised poses.
+    """Re-register each edge of `optimized`, and each `discovered` pair (added as uncertain
+    edges, see `discover_loop_closures`), by ICP from the optimised poses.
 
     Returns the refined graph and the number of edges where ICP diverged and the optimised
     relative pose was kept (see `multiscale_icp`).
     """
-    voxel = config["voxel_size"]
+    voxel = config.registration.voxel_size
     scales = [voxel, voxel / 2, voxel / 4]
     settings = {"voxel_sizes": scales, "iterations": REFINE_ITERATIONS,
-                "icp_method": config["icp_method"], **ICP_RULES}
+                "icp_method": config.refinement.icp_method, **ICP_RULES}
     edges = [(e.source_node_id, e.target_node_id, e.uncertain) for e in optimized.edges]
     edges += [(s, t, True) for s, t in discovered]
     refined, diverged = reg.PoseGraph(), 0
@@ -72,7 +72,7 @@ def refine_pose_graph(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Point
         record = cache.get(key)
         if record is None:
             transformation, information, kept_initial = multiscale_icp(
-                clouds[s], clouds[t], scales, REFINE_ITERATIONS, init, config["icp_method"])
+                clouds[s], clouds[t], scales, REFINE_ITERATIONS, init, config.refinement.icp_method)
             record = cache.put(key, transformation, information,
                                icp_kept_initial=kept_initial)
         diverged += bool(record["icp_kept_initial"])

@@ -1,4 +1,4 @@
-"""Stage 2: fragment registration into a global pose graph.
+"""Stage "registration": fragment registration into a global pose graph.
 
 Edges: consecutive fragments of an RGB-D sequence get an *odometry edge* (RGB-D odometry
 across the fragment boundary, refined by ICP); every other pair is a *loop-closure
@@ -14,8 +14,9 @@ edge carries point-to-plane information (`information.py`).
 """
 from __future__ import annotations
 
+import time
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Any, Callable, Sequence
 
 import numpy as np
 import open3d as o3d
@@ -23,6 +24,8 @@ import open3d as o3d
 from o3d_geotr.baselines import downsample_with_normals
 
 from .backends import backend_settings, register_global
+from .config import ReconstructionConfig
+from .consistency import contradicted_edges
 from .icp import ICP_RULES, multiscale_icp
 from .information import edge_information
 from .numerics import quantize_information, quantize_transform
@@ -47,18 +50,33 @@ def verify_pair(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud
     return quantize_information(information), matched / max(smaller, 1)
 
 
+def geometric_verdict(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
+                      transformation: np.ndarray, information: np.ndarray,
+                      voxel: float) -> dict[str, float]:
+    """What the geometry says of an aligned pair, beside its overlap: the RMS residual of its
+    correspondences (metres, within 1.4 voxels) and how well its weakest motion direction is
+    pinned (the smallest eigenvalue of the point-to-plane information per correspondence: near
+    0 for two parallel planes that may slide)."""
+    evaluation = reg.evaluate_registration(source, target, 1.4 * voxel, transformation)
+    matched = max(len(evaluation.correspondence_set), 1)
+    weakest = float(np.linalg.eigvalsh(np.asarray(information) - np.identity(6))[0]) / matched
+    return {"inlier_rmse": round(float(evaluation.inlier_rmse), 6),
+            "weakest_direction": round(max(weakest, 0.0), 6)}
+
+
 def register_odometry_pair(paths: Sequence[Path], clouds: Sequence[o3d.geometry.PointCloud],
-                           s: int, t: int, init: np.ndarray, config: Mapping[str, Any],
+                           s: int, t: int, init: np.ndarray, config: ReconstructionConfig,
                            cache: PairCache) -> dict[str, Any]:
     """ICP-verified odometry edge between consecutive fragments s and t = s + 1."""
-    settings = {"voxel_size": config["voxel_size"], "icp_method": config["icp_method"],
+    settings = {"voxel_size": config.registration.voxel_size,
+                "icp_method": config.refinement.icp_method,
                 **ICP_RULES}
     key = cache.key("odometry-icp", paths[s], paths[t], settings, init)
     record = cache.get(key)
     if record is None:
         transformation, information, kept_initial = multiscale_icp(
-            clouds[s], clouds[t], [config["voxel_size"]], [ODOMETRY_ICP_ITERATIONS], init,
-            config["icp_method"])
+            clouds[s], clouds[t], [config.registration.voxel_size], [ODOMETRY_ICP_ITERATIONS], init,
+            config.refinement.icp_method)
         record = cache.put(key, transformation, information, icp_kept_initial=kept_initial)
     return {**record, "source": s, "target": t, "kind": "odometry", "kept": True,
             "reason": "odometry"}
@@ -67,30 +85,55 @@ def register_odometry_pair(paths: Sequence[Path], clouds: Sequence[o3d.geometry.
 def register_loop_closure_pair(paths: Sequence[Path],
                                clouds: Sequence[o3d.geometry.PointCloud],
                                verification: Sequence[o3d.geometry.PointCloud], s: int, t: int,
-                               config: Mapping[str, Any], cache: PairCache) -> dict[str, Any]:
+                               config: ReconstructionConfig, cache: PairCache) -> dict[str, Any]:
     """Back-end registration of fragments s and t, judged by the weak-edge rule on the
     `verification` clouds (`verification_clouds` at `voxel_size`). Only the back-end's
     answer is cached: the information and overlap follow from it."""
-    backend = config["global_registration"]
+    backend = config.registration.global_registration
     key = cache.key(f"global-{backend}", paths[s], paths[t], backend_settings(backend, config))
     record = cache.get(key)
     if record is None:
+        start = time.perf_counter()
         result = register_global(backend, clouds[s], clouds[t], config)
         record = cache.put(key, quantize_transform(result.transformation),
-                           fitness=float(result.fitness))
+                           fitness=float(result.fitness),
+                           seconds=round(time.perf_counter() - start, 3))
     information, overlap = verify_pair(verification[s], verification[t],
-                                       record["transformation"], config["voxel_size"])
+                                       record["transformation"], config.registration.voxel_size)
     record = {"transformation": record["transformation"], "fitness": record["fitness"],
-              "information": information, "overlap": overlap}
+              "information": information, "overlap": overlap, "seconds": record.get("seconds"),
+              **geometric_verdict(verification[s], verification[t], record["transformation"],
+                                  information, config.registration.voxel_size)}
     if np.allclose(record["transformation"], np.identity(4)):
         kept, reason = False, "back-end returned the identity (no registration found)"
-    elif record["overlap"] < config["min_overlap_ratio"]:
+    elif record["overlap"] < config.registration.min_overlap_ratio:
         kept, reason = False, (f"overlap {record['overlap']:.3f} < min_overlap_ratio "
-                               f"{config['min_overlap_ratio']}")
+                               f"{config.registration.min_overlap_ratio}")
     else:
         kept, reason = True, f"overlap {record['overlap']:.3f}"
     kind = "loop_closure" if t > s + 1 else "consecutive"
     return {**record, "source": s, "target": t, "kind": kind, "kept": kept, "reason": reason}
+
+
+def not_placed_reasons(n_nodes: int, nodes: Sequence[int], edges: Sequence[dict[str, Any]]
+                       ) -> dict[int, str]:
+    """Why each fragment outside `nodes` (the largest connected set) is not placed: no pair
+    of it passed the weak-edge rule (with its best pair's verdict), or its kept edges link it
+    only to other fragments outside the set."""
+    reasons = {}
+    for i in sorted(set(range(n_nodes)) - set(nodes)):
+        own = [e for e in edges if i in (e["source"], e["target"])]
+        linked = sorted({e["source"] + e["target"] - i for e in own if e["kept"]})
+        if linked:
+            reasons[i] = (f"its kept edges link it only to fragment(s) {linked}, outside the "
+                          f"largest connected set of {len(nodes)} fragments")
+            continue
+        scored = [e for e in own if e.get("overlap") is not None]
+        best = max(scored, key=lambda e: e["overlap"]) if scored else None
+        reasons[i] = ("no pair of it passed the weak-edge rule" + (
+            f" (best: with fragment {best['source'] + best['target'] - i}, {best['reason']})"
+            if best else ""))
+    return reasons
 
 
 def largest_component(n_nodes: int, edges: Sequence[dict[str, Any]]) -> list[int]:
@@ -161,7 +204,7 @@ def candidate_pairs(n_fragments: int) -> list[tuple[int, int]]:
 
 
 def register_fragments(paths: Sequence[Path], clouds: Sequence[o3d.geometry.PointCloud],
-                       config: Mapping[str, Any], cache: PairCache,
+                       config: ReconstructionConfig, cache: PairCache,
                        odometry_init: Callable[[int], np.ndarray] | None = None,
                        on_pair: Callable[[], None] = lambda: None) -> tuple[
                            reg.PoseGraph, list[dict[str, Any]], list[int]]:
@@ -171,9 +214,11 @@ def register_fragments(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Poin
     `odometry_init(s)` gives the fragment s -> s + 1 initial guess from RGB-D odometry; without
     it (fragment folders) consecutive pairs go to the back-end too. A fragment none of whose
     pairs passes the weak-edge rule cannot be placed: the graph holds the largest connected
-    set of fragments (all of them for RGB-D input, which odometry edges connect).
+    set of fragments (all of them for RGB-D input, which odometry edges connect). Without
+    odometry, an edge that the loops it closes contradict is rejected (`consistency.py`). A sequence
+    that makes one fragment has nothing to register: its graph is that fragment alone.
     """
-    verification = verification_clouds(clouds, config["voxel_size"])
+    verification = verification_clouds(clouds, config.registration.voxel_size)
     edges = []
     for s, t in candidate_pairs(len(paths)):
         if odometry_init is not None and t == s + 1:
@@ -183,8 +228,11 @@ def register_fragments(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Poin
             edges.append(register_loop_closure_pair(paths, clouds, verification, s, t,
                                                      config, cache))
         on_pair()
+    if odometry_init is None:        # no odometry chain: loops must vouch for the edges
+        for n, reason in contradicted_edges(edges).items():
+            edges[n] = {**edges[n], "kept": False, "reason": reason}
     nodes = largest_component(len(paths), edges)
-    if len(nodes) < 2:
+    if len(nodes) < 2 and len(paths) > 1:
         raise ValueError(f"no two of the {len(paths)} fragments in {paths[0].parent} could be "
                          "registered (every pair failed the weak-edge rule); lower "
                          "min_overlap_ratio, try another back-end or check the input")

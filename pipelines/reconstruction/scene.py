@@ -1,4 +1,4 @@
-"""Stage 4: the scene -- all frames fused with their optimised poses, trajectories, glTF.
+"""Stage "scene": all frames fused with their optimised poses, trajectories, glTF.
 
 RGB-D input: frame pose = fragment pose x frame-in-fragment pose; every frame is fused into
 one TSDF (VoxelBlockGrid) from which the mesh and the point cloud are extracted. Fragment
@@ -8,13 +8,14 @@ trajectory lists one pose per fragment.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable, Mapping, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 import open3d as o3d
 
 from pipelines.io_formats import write_trajectory_log
 
+from .config import ReconstructionConfig
 from .fragments import integrate_frames
 from .geometry_files import canonical_point_cloud, write_mesh, write_point_cloud
 from .gltf import write_glb
@@ -49,10 +50,10 @@ def write_trajectories(out: Path, poses: Sequence[np.ndarray], frame_rate: float
 
 
 def integrate_scene(sequence: RGBDSequence, poses: Sequence[np.ndarray],
-                    config: Mapping[str, Any], out: Path,
+                    config: ReconstructionConfig, out: Path,
                     on_frame: Callable[[], None] = lambda: None) -> dict[str, int]:
     """Fuse all frames, write mesh, point cloud, .glb and trajectories; return counts
-    (frames without depth are counted; stage 1 named them)."""
+    (frames without depth are counted; the "fragments" stage named them)."""
     volume = TSDFVolume(config, sequence)
     skipped = integrate_frames(sequence, range(len(sequence)), poses, config, volume, on_frame)
     mesh = volume.extract_triangle_mesh()
@@ -62,24 +63,24 @@ def integrate_scene(sequence: RGBDSequence, poses: Sequence[np.ndarray],
     write_mesh(out / SCENE_MESH, mesh)
     write_point_cloud(out / SCENE_POINTS, cloud)
     write_glb(out / SCENE_GLB, mesh)
-    write_trajectories(out, poses, config["frame_rate"])
+    write_trajectories(out, poses, config.input.frame_rate)
     return {"frames": len(poses), "frames_without_depth": len(skipped),
             "mesh_vertices": len(mesh.vertices),
             "mesh_triangles": len(mesh.triangles), "points": len(cloud.points)}
 
 
 def merge_fragments(clouds: Sequence[o3d.geometry.PointCloud], poses: Sequence[np.ndarray],
-                    indices: Sequence[int], config: Mapping[str, Any],
+                    indices: Sequence[int], config: ReconstructionConfig,
                     out: Path) -> dict[str, int]:
     """Union of the posed fragments (numbers `indices`) at the TSDF voxel size; write cloud,
     .glb and trajectories (one entry per placed fragment)."""
     merged = o3d.geometry.PointCloud()
     for cloud, pose in zip(clouds, poses):
         merged += o3d.geometry.PointCloud(cloud).transform(pose)
-    voxel = config["tsdf_cubic_size"] / TSDF_RESOLUTION
+    voxel = config.fragments.tsdf_cubic_size / TSDF_RESOLUTION
     merged = canonical_point_cloud(merged.voxel_down_sample(voxel))
     write_point_cloud(out / SCENE_MESH, merged)
     write_point_cloud(out / SCENE_POINTS, merged)
     write_glb(out / SCENE_GLB, merged)
-    write_trajectories(out, poses, config["frame_rate"], indices)
+    write_trajectories(out, poses, config.input.frame_rate, indices)
     return {"fragments": len(poses), "points": len(merged.points)}

@@ -13,14 +13,16 @@ from pathlib import Path
 from typing import Any, Mapping, Sequence
 
 from ..atomic import write_json_atomic
+from .config import ReconstructionConfig
 
 STATE_FOLDER = ".state"
 
 
-def stage_key(previous: str, config: Mapping[str, Any], settings: Sequence[str],
+def stage_key(previous: str, config: ReconstructionConfig, settings: Sequence[str],
               extra: Any = None) -> str:
     """Hash of the previous stage's key, the named config settings and `extra` inputs."""
-    content = {"previous": previous, "settings": {k: config[k] for k in settings},
+    flat = config.to_open3d()
+    content = {"previous": previous, "settings": {k: flat[k] for k in settings},
                "extra": extra}
     return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
 

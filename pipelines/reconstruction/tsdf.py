@@ -4,12 +4,11 @@
 """
 from __future__ import annotations
 
-from typing import Any, Mapping
-
 import numpy as np
 import open3d as o3d
 import open3d.core as o3c
 
+from .config import ReconstructionConfig
 from .geometry_files import canonical_mesh, canonical_point_cloud
 from .inputs import RGBDSequence
 
@@ -21,8 +20,8 @@ MIN_OBSERVATIONS = 3
 class TSDFVolume:
     """A coloured TSDF volume; integrate frames with camera-to-world poses, extract geometry."""
 
-    def __init__(self, config: Mapping[str, Any], sequence: RGBDSequence):
-        self.voxel_size = config["tsdf_cubic_size"] / TSDF_RESOLUTION
+    def __init__(self, config: ReconstructionConfig, sequence: RGBDSequence):
+        self.voxel_size = config.fragments.tsdf_cubic_size / TSDF_RESOLUTION
         self.depth_scale = sequence.depth_scale
         self.depth_max = sequence.depth_max
         self.intrinsic = o3c.Tensor(sequence.intrinsic.intrinsic_matrix, o3c.float64)
@@ -31,8 +30,8 @@ class TSDFVolume:
             attr_dtypes=(o3c.float32, o3c.float32, o3c.float32),
             attr_channels=((1), (1), (3)),
             voxel_size=self.voxel_size, block_resolution=16,
-            block_count=int(config["block_count"]))
-        self.trunc_multiplier = max(float(config["sdf_trunc"]) / self.voxel_size, 1.0)
+            block_count=int(config.fragments.block_count))
+        self.trunc_multiplier = max(float(config.fragments.sdf_trunc) / self.voxel_size, 1.0)
         self.frames = 0
 
     def integrate(self, color: o3d.geometry.Image, depth: o3d.geometry.Image,

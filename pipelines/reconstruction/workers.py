@@ -1,4 +1,4 @@
-"""Worker processes for stage 1 (Open3D's `python_multi_threading`): fragments are
+"""Worker processes for the "fragments" stage (Open3D's `python_multi_threading`): fragments are
 independent, so each is made in its own process, one per core.
 
 Processes are spawned, not forked: a fork after torch or OpenMP have started threads can

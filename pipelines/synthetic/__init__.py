@@ -4,7 +4,8 @@ Python API:
     generate_dataset(out_dir, scenes, seed, SynthConfig(...))  -> list[SceneResult]
     generate_scene(out_dir, seed, SynthConfig(...), index)     -> SceneResult
     build_scene(rng, kind), Renderer, make_trajectory            for in-memory use
-CLI: `o3d-geotr synth OUT --scenes N --seed S --frames F --frames-per-fragment K`.
+CLI: `o3d-geotr synth OUT --scenes N --seed S --frames F --frames-per-fragment K`
+(`--object-meshes DIR`: real meshes among the furniture and objects, `meshes.py`).
 The folder layout is described in `pipelines.synthetic.generate`.
 """
 from .config import SynthConfig

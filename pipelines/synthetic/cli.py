@@ -29,11 +29,16 @@ from .real_scans import MIN_OVERLAP, build_asset_scenes
               help="Instead of procedural scenes, build real training scenes from this assets "
                    "folder (../shared/assets: TUM RGB-D sequences fused into fragments, real "
                    "Kinect scans cut into pairs; pipelines/synthetic/real_scans.py).")
+@click.option("--object-meshes", type=click.Path(path_type=Path), default=None,
+              help="Put real meshes from this folder into the rooms as furniture and clutter "
+                   "(../shared/assets/object_meshes: ModelNet furniture, chairs, Stanford "
+                   "scans; pipelines/synthetic/meshes.py).")
 @click.option("--overwrite", is_flag=True, help="Replace the output of an earlier run in OUT.")
 @click.option("--resume", is_flag=True,
               help="Continue an interrupted run in OUT with the same options.")
 def synth(out: Path, scenes: int, seed: int, frames: int, frames_per_fragment: int,
-          noise: bool, sensor: str, real_assets: Path | None, overwrite: bool, resume: bool) -> None:
+          noise: bool, sensor: str, real_assets: Path | None, object_meshes: Path | None,
+          overwrite: bool, resume: bool) -> None:
     """Render procedural indoor scenes as RGB-D sequences and 3DMatch-style fragments into OUT.
 
     Per scene: OUT/<scene>/{color,depth}/NNNNNN.png, camera_intrinsic.json, trajectory.log
@@ -51,7 +56,7 @@ def synth(out: Path, scenes: int, seed: int, frames: int, frames_per_fragment: i
         return
     try:
         config = SynthConfig(frames=frames, frames_per_fragment=frames_per_fragment,
-                             noise=noise, sensor=sensor)
+                             noise=noise, sensor=sensor, object_meshes=object_meshes)
         results = generate_dataset(out, scenes=scenes, seed=seed, config=config,
                                    overwrite=overwrite, resume=resume, progress=True)
     except ValueError as error:

@@ -1,10 +1,12 @@
 """Settings of the synthetic RGB-D generator, validated once, saved with every dataset."""
 from __future__ import annotations
 
+import os
 from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
+from .meshes import mesh_files
 from .noise import SENSORS
 
 #: PrimeSense / ICL-NUIM intrinsics at 640x480; smaller test images scale them.
@@ -13,7 +15,7 @@ BASE_WIDTH, BASE_HEIGHT, BASE_FOCAL = 640, 480, 525.0
 
 @dataclass(frozen=True)
 class SynthConfig:
-    """What to generate per scene. Every field is saved in `synth_config.json`.
+    """What to generate per scene. Every field that is set is saved in `synth_config.json`.
 
     frames:               RGB-D frames per scene, at `fps`.
     frames_per_fragment:  consecutive frames fused into one 3DMatch fragment (3DMatch: 50);
@@ -31,6 +33,11 @@ class SynthConfig:
     overlap_radius:       neighbour radius of the overlap ratio (1.5 x fragment voxel).
     match_overlap:        pairs above this overlap form the 3DMatch-like set.
     lomatch_overlap:      pairs in (lomatch_overlap, match_overlap] form the 3DLoMatch set.
+    object_meshes:        folder of real meshes put into the rooms as furniture and clutter
+                          (`meshes.MESH_LAYOUT`, e.g. ../shared/assets/object_meshes; a
+                          path is kept as its string), or None for procedural shapes only
+                          (then it is not saved, and the files are those of the procedural
+                          generator).
     """
 
     frames: int = 300
@@ -48,6 +55,7 @@ class SynthConfig:
     overlap_radius: float = 0.0375
     match_overlap: float = 0.3
     lomatch_overlap: float = 0.1
+    object_meshes: str | None = None
 
     def __post_init__(self) -> None:
         for name in ("frames", "frames_per_fragment", "width", "height"):
@@ -70,6 +78,9 @@ class SynthConfig:
         if not 0 <= self.lomatch_overlap < self.match_overlap <= 1:
             raise ValueError("need 0 <= lomatch_overlap < match_overlap <= 1, got "
                              f"{self.lomatch_overlap} and {self.match_overlap}")
+        if self.object_meshes is not None:
+            object.__setattr__(self, "object_meshes", os.fspath(self.object_meshes))
+            mesh_files(self.object_meshes)
 
     @property
     def num_fragments(self) -> int:
@@ -84,7 +95,11 @@ class SynthConfig:
                          [0.0, 0.0, 1.0]])
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        """The settings; `object_meshes` only when set (JSON-friendly)."""
+        values = asdict(self)
+        if values["object_meshes"] is None:
+            del values["object_meshes"]
+        return values
 
     @classmethod
     def from_dict(cls, values: dict) -> "SynthConfig":

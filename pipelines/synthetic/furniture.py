@@ -1,4 +1,4 @@
-"""Furniture and small objects composed of boxes and frusta, in a local frame.
+"""Furniture and small objects composed of boxes, frusta and real meshes, in a local frame.
 
 Local frame: x to the right, y to the front (an item against a wall has its back, -y, at
 the wall), z up from the floor; the footprint is the rectangle |x| <= w/2, |y| <= d/2 and no
@@ -11,19 +11,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .meshes import MeshAsset
 from .palette import FABRICS, FURNITURE, OBJECTS, WOODS, draw, hsv, pick_color
 from .primitives import FABRIC, PLAIN, MeshBuilder, yaw_matrix
 
 
 @dataclass(frozen=True)
 class Part:
-    """'box': centre + size (x, y, z); 'frustum': base centre + (r_bottom, r_top, height)."""
+    """'box': centre + size (x, y, z); 'frustum': base centre + (r_bottom, r_top, height);
+    'mesh': base centre + size (x, y, z) that the unit box of `asset` is scaled to."""
 
     shape: str
     center: tuple[float, float, float]
     size: tuple[float, float, float]
     color: np.ndarray
     material: int = PLAIN
+    asset: MeshAsset | None = None
 
 
 @dataclass(frozen=True)
@@ -69,6 +72,11 @@ class Placed:
             if part.shape == "box":
                 builder.box(self.to_world(part.center), part.size, part.color, part.material,
                             yaw=self.yaw)
+            elif part.shape == "mesh":
+                asset = part.asset
+                colors = part.color if asset.colors is None else asset.colors
+                builder.mesh(self.to_world(asset.vertices * part.size + part.center),
+                             asset.triangles, colors, part.material)
             else:
                 builder.frustum(self.to_world(part.center), *part.size, part.color,
                                 part.material)
@@ -270,3 +278,13 @@ def book_row(rng: np.random.Generator, length: float, max_height: float,
                           pick_color(rng, OBJECTS)))
         height, x = max(height, hb), x + t
     return Furniture("books", (length, depth, height), tuple(parts))
+
+
+def mesh_object(rng: np.random.Generator, asset: MeshAsset,
+                max_height: float = np.inf) -> Furniture:
+    """A real mesh at a size of its category (at most `max_height` tall), in a palette
+    colour of its category unless it has colours of its own."""
+    size = tuple(float(v) for v in asset.draw_size(rng, max_height))
+    color, material = draw(rng, asset.rule.styles)
+    return Furniture(f"mesh:{asset.name}", size,
+                     (Part("mesh", (0.0, 0.0, 0.0), size, color, material, asset),))

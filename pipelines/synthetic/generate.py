@@ -36,6 +36,7 @@ from ..io_formats import (FragmentPairs, read_gt_info, read_gt_log, read_overlap
                           write_camera_intrinsic_json, write_camera_poses_log)
 from .config import SynthConfig
 from .fragments import FragmentFusion, pair_ground_truth
+from .meshes import load_library
 from .noise import noisy_color, noisy_depth
 from .render import Renderer
 from .scene import build_scene, layout_kind_for
@@ -81,7 +82,8 @@ def _render_scene(folder: Path, name: str, seed: int, index: int, config: SynthC
                   progress: bool) -> dict:
     """Write every file of one scene into `folder`; returns the scene.json content."""
     kind = layout_kind_for(index, seed)
-    scene = build_scene(_rng(seed, index, 0), kind)
+    meshes = None if config.object_meshes is None else load_library(config.object_meshes)
+    scene = build_scene(_rng(seed, index, 0), kind, meshes)
     intrinsic = config.intrinsic_matrix
     renderer = Renderer(scene.mesh, scene.light, intrinsic, config.width, config.height)
     poses = make_trajectory(scene, renderer, config.frames, config.fps, _rng(seed, index, 1))

@@ -1,4 +1,4 @@
-"""Triangle primitives (boxes, cylinders, frusta) collected into one coloured mesh.
+"""Triangle primitives (boxes, cylinders, frusta, meshes) collected into one coloured mesh.
 
 Every face gets its own vertices, so per-triangle colours are also exact vertex colours
 (the ground-truth mesh can be written as a plain PLY). Each triangle also carries a
@@ -99,6 +99,13 @@ class MeshBuilder:
         centroid = base_center + [0, 0, height / 2]
         self._add(vertices, np.concatenate([side, caps]), np.asarray(color, float), material,
                   centroid)
+
+    def mesh(self, vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray,
+             material: int = PLAIN) -> None:
+        """A triangle mesh in world coordinates, winding as it is; `colors`: (T,3) or (3,)."""
+        corners = np.asarray(vertices, float)[triangles].reshape(-1, 3)
+        self._add(corners, np.arange(len(corners)).reshape(-1, 3), np.asarray(colors, float),
+                  material, None)
 
     def build(self) -> TriangleSoup:
         return TriangleSoup(np.concatenate(self._vertices),

@@ -1,16 +1,22 @@
-"""What goes into a room: a furnishing programme per room style, then clutter on supports."""
+"""What goes into a room: a furnishing programme per room style, then clutter on supports.
+
+With a mesh folder (`meshes.MeshLibrary`) some floor items and objects on supports are real
+meshes; without one the random draws, and so the scenes, are those of the procedural rooms.
+"""
 from __future__ import annotations
 
 import numpy as np
 
 from . import furniture as make
 from .furniture import Placed
+from .meshes import MeshLibrary
 from .placement import (Occupancy, WallFace, place_against_wall, place_chairs_around,
                         place_free, place_on_support, place_row_against_wall,
                         place_table_with_chairs)
 
 ROOM_STYLES = ("living", "bedroom", "office", "dining", "storage", "empty")
 _STYLE_WEIGHTS = np.array([0.24, 0.2, 0.2, 0.16, 0.14, 0.06])
+MESH_SHARE = 0.35  # share of the objects on supports that are real meshes (small assets)
 
 
 def choose_style(rng: np.random.Generator, corridor: bool) -> str:
@@ -107,7 +113,22 @@ def _floor_clutter(occ: Occupancy, room: int, rng, count: int) -> list[Placed]:
     return items
 
 
-def _small_object(parent: Placed, clearance: float, rng) -> make.Furniture:
+def _mesh_furniture(occ: Occupancy, room: int, rng, meshes: MeshLibrary,
+                    count: int) -> list[Placed]:
+    """Real furniture meshes (sofas, tables, chairs...) free-standing at free spots."""
+    items: list[Placed] = []
+    for _ in range(count):
+        item = make.mesh_object(rng, meshes.pick(rng, floor=True))
+        _keep(items, place_free(occ, room, item, rng, max_tilt=0.3))
+    return items
+
+
+def _small_object(parent: Placed, clearance: float, rng,
+                  meshes: MeshLibrary | None) -> make.Furniture:
+    """An object for a support of `parent` under `clearance`: a real mesh at MESH_SHARE
+    when there are small ones, else books, a lamp, a box or a container."""
+    if meshes is not None and meshes.small and rng.random() < MESH_SHARE:
+        return make.mesh_object(rng, meshes.pick(rng, floor=False), clearance - 0.03)
     kind = parent.item.kind
     if kind == "shelf" and rng.random() < 0.6:
         return make.book_row(rng, rng.uniform(0.15, 0.5), min(clearance - 0.03, 0.3),
@@ -119,8 +140,8 @@ def _small_object(parent: Placed, clearance: float, rng) -> make.Furniture:
     return make.container(rng, small=True)
 
 
-def fill_supports(floor_items: list[Placed], rng, clutter: float,
-                  ceiling: float) -> list[Placed]:
+def fill_supports(floor_items: list[Placed], rng, clutter: float, ceiling: float,
+                  meshes: MeshLibrary | None = None) -> list[Placed]:
     """Small objects on table tops, shelf boards, cabinets and stacked boxes."""
     objects: list[Placed] = []
     queue = list(floor_items)
@@ -131,7 +152,7 @@ def fill_supports(floor_items: list[Placed], rng, clutter: float,
             expected = clutter * (x1 - x0) * (y1 - y0) / 0.06
             taken: list = []
             for _ in range(int(rng.poisson(expected))):
-                item = _small_object(parent, support.clearance, rng)
+                item = _small_object(parent, support.clearance, rng, meshes)
                 placed = place_on_support(parent, support, item, taken, rng, ceiling)
                 if placed:
                     objects.append(placed)
@@ -141,10 +162,14 @@ def fill_supports(floor_items: list[Placed], rng, clutter: float,
 
 
 def furnish_room(occ: Occupancy, faces: list[WallFace], room: int, style: str,
-                 rng: np.random.Generator, ceiling: float) -> list[Placed]:
-    """Floor furniture of the style, floor clutter, then objects on every support."""
+                 rng: np.random.Generator, ceiling: float,
+                 meshes: MeshLibrary | None = None) -> list[Placed]:
+    """Floor furniture of the style, real furniture meshes, floor clutter, then objects on
+    every support."""
     clutter = rng.uniform(0.1, 1.0)
     items = _PROGRAMMES[style](occ, [f for f in faces if f.room == room], room, rng)
     if style not in ("empty", "corridor"):
+        if meshes is not None and meshes.floor:
+            items += _mesh_furniture(occ, room, rng, meshes, int(rng.poisson(1 + clutter)))
         items += _floor_clutter(occ, room, rng, int(rng.poisson(3 * clutter)))
-    return items + fill_supports(items, rng, clutter, ceiling)
+    return items + fill_supports(items, rng, clutter, ceiling, meshes)

@@ -7,6 +7,7 @@ import numpy as np
 
 from .furniture import Placed
 from .layout import LAYOUT_KINDS, FloorPlan, PlanGrid, build_shell, make_plan
+from .meshes import MeshLibrary
 from .palette import hsv
 from .placement import Occupancy, reserve_doors, wall_faces
 from .primitives import PLAIN, MeshBuilder, TriangleSoup
@@ -46,8 +47,10 @@ def layout_kind_for(index: int, seed: int) -> str:
     return LAYOUT_KINDS[(index + seed) % len(LAYOUT_KINDS)]
 
 
-def build_scene(rng: np.random.Generator, kind: str) -> SyntheticScene:
-    """Plan, walls with openings, furniture per room, objects on supports, ceiling lights."""
+def build_scene(rng: np.random.Generator, kind: str,
+                meshes: MeshLibrary | None = None) -> SyntheticScene:
+    """Plan, walls with openings, furniture per room, objects on supports, ceiling lights;
+    with `meshes`, real meshes among the furniture and objects."""
     plan, grid = make_plan(kind, rng)
     builder = MeshBuilder()
     build_shell(builder, plan, rng)
@@ -57,7 +60,7 @@ def build_scene(rng: np.random.Generator, kind: str) -> SyntheticScene:
     styles, items = {}, []
     for room in sorted({room for _, room in plan.rects}):
         styles[room] = choose_style(rng, corridor=(kind == "corridor" and room == 0))
-        items += furnish_room(occupancy, faces, room, styles[room], rng, plan.height)
+        items += furnish_room(occupancy, faces, room, styles[room], rng, plan.height, meshes)
     for placed in items:
         placed.add_to(builder)
     fixture = hsv(rng, (0, 1), (0, 0.1), (0.85, 1.0))

@@ -22,7 +22,7 @@ PROVENANCE_KEYS = ("step", "training")
 #: Model config keys that only change inference (no weight depends on them): settings tuned
 #: on validation data after training may override them at export.
 INFERENCE_KEYS = ("num_correspondences", "dual_normalization", "num_sinkhorn_iterations",
-                  "orientations")
+                  "orientations", "max_points", "max_superpoints", "training_extent_m")
 
 
 def inference_weights(checkpoint: dict) -> dict:
