@@ -59,7 +59,7 @@ PAIR_CACHE = "cache/pairs"
 PIPELINE_VERSION = "2"
 # Per stage, bumped when that stage's results change for the same settings, so that runs made
 # before resume from the stage before it.
-STAGE_VERSIONS = {"fragments": 6, "registration": 6, "frames": 6}
+STAGE_VERSIONS = {"fragments": 6, "registration": 7, "frames": 6}
 
 class _Run:
     """State shared by the stages of one `reconstruct` call."""

@@ -184,8 +184,10 @@ def chain_poses(nodes: Sequence[int], edges: Sequence[dict[str, Any]]) -> list[n
 
 def build_pose_graph(nodes: Sequence[int], edges: Sequence[dict[str, Any]],
                      poses: Sequence[np.ndarray]) -> reg.PoseGraph:
-    """Pose graph of `nodes` (graph node k = fragment nodes[k]) with their kept edges;
-    loop closures are uncertain."""
+    """Pose graph of `nodes` (graph node k = fragment nodes[k]) with their kept edges; every
+    back-end edge is uncertain (the line process may prune it), odometry edges are certain.
+    Consecutive files of a fragment folder are registered like any other pair: their order
+    says nothing of how they overlap."""
     index = {fragment: k for k, fragment in enumerate(nodes)}
     pose_graph = reg.PoseGraph()
     for pose in poses:
@@ -194,7 +196,7 @@ def build_pose_graph(nodes: Sequence[int], edges: Sequence[dict[str, Any]],
         if edge["kept"] and edge["source"] in index and edge["target"] in index:
             pose_graph.edges.append(reg.PoseGraphEdge(
                 index[edge["source"]], index[edge["target"]], edge["transformation"],
-                edge["information"], uncertain=edge["kind"] == "loop_closure"))
+                edge["information"], uncertain=edge["kind"] != "odometry"))
     return pose_graph
 
 

@@ -1,0 +1,486 @@
+"""Multiway benchmark on unordered fragment sets (`bench/multiway.py --unordered`).
+
+A fragment folder (3DMatch layout, `o3d-geotr reconstruct FOLDER`) has no odometry: every
+pair goes to the back-end, so the back-end decides which fragments are placed and whether a
+wrong edge survives. The sets, each fragment in its own frame and the files in a seeded
+random order (so file order says nothing about overlap):
+
+- synthetic, from held-out `o3d-geotr synth` scenes (--seed, --sequences, --frames): per
+  scene a ">30%" set (the fragments that pairs above 30 % overlap connect) and a "10-30%"
+  set (fragments no two of which overlap above 30 %, connected by pairs of 10-30 %), each
+  fragment moved by a seeded random rotation and translation;
+- real: fragments 0, 1, 4, 6, 7, 10 of 3DMatch's redkitchen from the pairs in --real
+  (../shared/data/real_validation), in their own frames, their true poses chained from the
+  pairs' gt.txt over a maximum-overlap spanning tree and checked on the other pairs.
+
+Per set, each back-end and the truth (an oracle, not a back-end: the pipeline's global
+registration answers every pair with its true relative pose, patched in this process only)
+run the same pipeline. Figures, with fragment errors measured at each fragment's centroid
+(so a fragment's arbitrary frame origin does not scale its rotation error):
+- within tolerance: placed fragments within PLACED_METRES and PLACED_DEGREES of the truth
+  under the alignment of estimated to true poses that places most of them (anchored on each
+  placed fragment in turn, and refitted on the fragments it places);
+- ATE: RMSE of the centroid errors of all placed fragments under that alignment;
+- wrong edges kept: edges of the final pose graph whose relative pose is off the truth by
+  more than the same tolerance;
+- not placed: report.json's `fragments_not_placed`;
+- seconds: of the stages the back-end drives (registration, optimisation, refinement), and
+  of the whole reconstruction (with the scene and its preview).
+
+    python bench/multiway.py --unordered --sequences 1 --markdown
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import hashlib
+import json
+import shutil
+import sys
+import time
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+from unittest import mock
+
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from multiway import backend_unavailable, make_sequences  # noqa: E402
+from pipelines import reconstruct  # noqa: E402
+from pipelines.atomic import write_json_atomic  # noqa: E402
+from pipelines.evaluation.pairs import rotation_error_degrees  # noqa: E402
+from pipelines.evaluation.trajectory import rigid_alignment  # noqa: E402
+from pipelines.io_formats import read_camera_poses_log, read_overlap_log  # noqa: E402
+from pipelines.reconstruction import registration  # noqa: E402
+from pipelines.reconstruction.geometry_files import read_pose_graph, write_point_cloud  # noqa: E402
+from pipelines.reconstruction.inputs import read_fragment  # noqa: E402
+from pipelines.reconstruction.pipeline import REFINED_POSE_GRAPH_OPTIMIZED  # noqa: E402
+from pipelines.synthetic import SynthConfig  # noqa: E402
+
+TRUTH = "truth (oracle)"
+TRUTH_NOTE = (f"{TRUTH}: every pair registered with its true relative pose (an oracle for "
+              "comparison, not a back-end); the rest of the pipeline as for the back-ends")
+PLACED_METRES, PLACED_DEGREES = 0.10, 5.0
+MATCH_OVERLAP = SynthConfig.match_overlap        # the overlap bands of 3DMatch / 3DLoMatch
+LOMATCH_OVERLAP = SynthConfig.lomatch_overlap
+OFFSET_METRES = 3.0            # random frames: translation uniform in [-3, 3] m per axis
+REAL_SCENE, REAL_FRAGMENTS = "7-scenes-redkitchen", (0, 1, 4, 6, 7, 10)
+GT_CHECK_RADIUS = 0.0375       # metres: a point is aligned if a neighbour is this close
+TRUTH_FILE = "truth.json"      # in each set folder, beside cloud_bin_*.ply
+REGISTRATION_STAGES = ("registration", "optimization", "refinement")   # what the back-end drives
+
+
+@dataclass(frozen=True)
+class TruthSet:
+    """A fragment set on disk with its true fragment-to-world poses (index K: cloud_bin_K)."""
+
+    name: str
+    folder: Path
+    poses: list[np.ndarray]
+    centres: list[np.ndarray]     # each fragment's centroid in its own frame
+    fingerprints: dict[str, int]  # digest of a fragment's points -> K
+    about: dict[str, Any]
+
+    def relative(self, s: int, t: int) -> np.ndarray:
+        """True motion of fragment s into fragment t."""
+        return np.linalg.inv(self.poses[t]) @ self.poses[s]
+
+
+def points_digest(cloud: o3d.geometry.PointCloud) -> str:
+    """Digest of a cloud's points: identifies a fragment among those the pipeline reads."""
+    return hashlib.sha1(np.asarray(cloud.points).tobytes()).hexdigest()
+
+
+def load_set(folder: Path) -> TruthSet:
+    """Read a set written by `write_set`: its truth and its fragments as the pipeline reads them."""
+    truth = json.loads((folder / TRUTH_FILE).read_text())
+    clouds = [read_fragment(folder / f"cloud_bin_{k}.ply") for k in range(len(truth["poses"]))]
+    return TruthSet(truth["name"], folder, [np.array(p) for p in truth["poses"]],
+                    [np.asarray(c.points).mean(axis=0) for c in clouds],
+                    {points_digest(c): k for k, c in enumerate(clouds)}, truth["about"])
+
+
+def random_motion(rng: np.random.Generator) -> np.ndarray:
+    """A rigid motion: uniformly random rotation, translation uniform in +-OFFSET_METRES."""
+    motion = np.identity(4)
+    motion[:3, :3] = Rotation.from_quat(rng.normal(size=4)).as_matrix()
+    motion[:3, 3] = rng.uniform(-OFFSET_METRES, OFFSET_METRES, size=3)
+    return motion
+
+
+def set_rng(seed: int, name: str) -> np.random.Generator:
+    """The random stream of one set: a function of the seed and the set's folder name."""
+    return np.random.default_rng([seed, zlib.crc32(name.encode())])
+
+
+def overlap_of(overlaps: dict[tuple[int, int], float], a: int, b: int) -> float:
+    """Overlap of fragments a and b, listed once in either order (an absent pair: 0)."""
+    return overlaps.get((a, b), overlaps.get((b, a), 0.0))
+
+
+def band_counts(members: Sequence[int], overlaps: dict[tuple[int, int], float]) -> list[int]:
+    """Pairs of `members` with overlap > 30 %, 10-30 % and below."""
+    values = [overlap_of(overlaps, a, b) for k, a in enumerate(members) for b in members[k + 1:]]
+    return [sum(v > MATCH_OVERLAP for v in values),
+            sum(LOMATCH_OVERLAP < v <= MATCH_OVERLAP for v in values),
+            sum(v <= LOMATCH_OVERLAP for v in values)]
+
+
+def write_set(folder: Path, name: str, clouds: Sequence[o3d.geometry.PointCloud],
+              poses: Sequence[np.ndarray], origins: Sequence[str], about: dict[str, Any],
+              rng: np.random.Generator, move: bool) -> None:
+    """Write the fragments as cloud_bin_K.ply in a random order (each moved into a random
+    frame if `move`) and their true poses; the truth file last, so it marks a whole set."""
+    order = rng.permutation(len(clouds))
+    true_poses = []
+    for k, index in enumerate(order):
+        cloud, pose = o3d.geometry.PointCloud(clouds[index]), np.asarray(poses[index])
+        if move:
+            motion = random_motion(rng)
+            cloud.transform(motion)
+            pose = pose @ np.linalg.inv(motion)
+        write_point_cloud(folder / f"cloud_bin_{k}.ply", cloud)
+        true_poses.append(pose.tolist())
+    write_json_atomic(folder / TRUTH_FILE, {
+        "name": name, "poses": true_poses,
+        "about": {**about, "fragments": [origins[i] for i in order]}})
+
+
+def match_band(n: int, overlaps: dict[tuple[int, int], float]) -> list[int]:
+    """The largest set of fragments that pairs above 30 % overlap connect."""
+    edges = [{"source": a, "target": b, "kept": overlap_of(overlaps, a, b) > MATCH_OVERLAP}
+             for a in range(n) for b in range(a + 1, n)]
+    return registration.largest_component(n, edges)
+
+
+def lomatch_band(n: int, overlaps: dict[tuple[int, int], float]) -> list[int]:
+    """The largest set, grown greedily from each fragment, in which no two fragments overlap
+    above 30 % and each joins by a pair of 10-30 % (the largest overlap in the band first)."""
+    best: list[int] = []
+    for start in range(n):
+        chosen = [start]
+        while True:
+            links = {k: max(overlap_of(overlaps, k, c) for c in chosen) for k in range(n)
+                     if k not in chosen}
+            fits = [k for k, link in links.items() if LOMATCH_OVERLAP < link <= MATCH_OVERLAP]
+            if not fits:
+                break
+            chosen.append(max(fits, key=lambda k: (links[k], -k)))
+        if len(chosen) > len(best):
+            best = sorted(chosen)
+    return best
+
+
+def make_synthetic_sets(work: Path, scenes: int, frames: int, seed: int) -> list[Path]:
+    """Two band sets per held-out synthetic scene (generated or reused under work/)."""
+    folders = []
+    for scene in make_sequences(work, scenes, frames, seed, SynthConfig.frames_per_fragment):
+        fragments = scene / "fragments"
+        world = read_camera_poses_log(fragments / "fragment_poses.log")
+        overlaps = read_overlap_log(fragments / "gt_overlap.log")
+        info = json.loads((scene / "scene.json").read_text())
+        for band, label, members in (("match", ">30%", match_band(len(world), overlaps)),
+                                     ("lomatch", "10-30%", lomatch_band(len(world), overlaps))):
+            folder = work / "sets" / f"{scene.name}_{band}"
+            if len(members) >= 2 and not (folder / TRUTH_FILE).is_file():
+                clouds = [read_fragment(fragments / f"cloud_bin_{i}.ply") for i in members]
+                write_set(folder, f"synth {info['index']} {info['scene']['layout']} {label}",
+                          clouds,
+                          [world[i] for i in members],
+                          [f"{scene.name}/cloud_bin_{i}" for i in members],
+                          {"pairs_by_band": band_counts(members, overlaps)},
+                          set_rng(seed, folder.name), move=True)
+            folders.extend([folder] if len(members) >= 2 else [])
+    return folders
+
+
+def read_real_fragments(folder: Path) -> tuple[dict[int, np.ndarray],
+                                               dict[tuple[int, int], np.ndarray],
+                                               dict[tuple[int, int], float]]:
+    """The REAL_FRAGMENTS' points by fragment id, the true motion (i, j): fragment j into
+    fragment i of each pair among them (meta.json names source j and target i), and the
+    benchmark's overlap of each pair. A fragment must be the same cloud in every pair."""
+    points: dict[int, np.ndarray] = {}
+    motions, overlaps = {}, {}
+    for pair in sorted(folder.glob(f"{REAL_SCENE}_*-*")):
+        meta = json.loads((pair / "meta.json").read_text())
+        source, target = meta["source_fragment"], meta["target_fragment"]
+        if not {source, target} <= set(REAL_FRAGMENTS):
+            continue
+        for fragment, role in ((source, "source"), (target, "target")):
+            cloud = np.load(pair / f"{role}.npy")
+            if not np.array_equal(points.setdefault(fragment, cloud), cloud):
+                raise ValueError(f"{pair}: fragment {fragment} differs from its cloud in "
+                                 "another pair")
+        motions[(target, source)] = np.loadtxt(pair / "gt.txt")
+        overlaps[(target, source)] = meta["benchmark_gt_overlap_log"]
+    missing = set(REAL_FRAGMENTS) - set(points)
+    if missing:
+        raise ValueError(f"{folder} holds no pair with {REAL_SCENE} fragment(s) {sorted(missing)}")
+    return points, motions, overlaps
+
+
+def aligned_share(source: np.ndarray, target: np.ndarray,
+                  motion: np.ndarray) -> tuple[float, float]:
+    """Share of `source` points that `motion` puts within GT_CHECK_RADIUS of `target`, and
+    the RMSE (metres) of those distances."""
+    moved = source @ motion[:3, :3].T + motion[:3, 3]
+    distances, _ = cKDTree(target).query(moved)
+    near = distances < GT_CHECK_RADIUS
+    return float(near.mean()), float(np.sqrt(np.mean(distances[near] ** 2)) if near.any() else 0)
+
+
+def check_real_motions(points: dict[int, np.ndarray],
+                       motions: dict[tuple[int, int], np.ndarray]) -> dict[str, dict]:
+    """Per pair: how well gt.txt aligns source into target (share, RMSE), against its inverse;
+    a gt.txt that aligns worse than its inverse maps the other way, which stops the run."""
+    checks = {}
+    for (i, j), motion in motions.items():
+        share, rmse = aligned_share(points[j], points[i], motion)
+        inverse, _ = aligned_share(points[j], points[i], np.linalg.inv(motion))
+        if share <= inverse:
+            raise ValueError(f"gt.txt of {REAL_SCENE}_{i}-{j} aligns fragment {j} into {i} "
+                             f"no better than its inverse ({share:.3f} <= {inverse:.3f})")
+        checks[f"{i}-{j}"] = {"aligned_share": round(share, 3), "rmse_cm": round(100 * rmse, 2),
+                              "inverse_aligned_share": round(inverse, 3)}
+    return checks
+
+
+def chain_real_poses(motions: dict[tuple[int, int], np.ndarray],
+                     overlaps: dict[tuple[int, int], float]
+                     ) -> tuple[dict[int, np.ndarray], list[tuple[int, int]]]:
+    """Fragment-to-world poses (world: REAL_FRAGMENTS[0]'s frame) chained over the spanning
+    tree that takes the pair of largest overlap reaching a new fragment first (Prim)."""
+    poses = {REAL_FRAGMENTS[0]: np.identity(4)}
+    tree = []
+    while len(poses) < len(REAL_FRAGMENTS):
+        i, j = max((pair for pair in motions if (pair[0] in poses) != (pair[1] in poses)),
+                   key=lambda pair: overlaps[pair])
+        if i in poses:
+            poses[j] = poses[i] @ motions[(i, j)]
+        else:
+            poses[i] = poses[j] @ np.linalg.inv(motions[(i, j)])
+        tree.append((i, j))
+    return poses, tree
+
+
+def pose_error(estimate: np.ndarray, truth: np.ndarray, centre: np.ndarray) -> tuple[float, float]:
+    """How far `estimate` puts the point `centre` from where `truth` does (metres), and the
+    angle between their rotations (degrees)."""
+    moved = [m[:3, :3] @ centre + m[:3, 3] for m in (np.asarray(estimate), np.asarray(truth))]
+    return float(np.linalg.norm(moved[0] - moved[1])), rotation_error_degrees(estimate, truth)
+
+
+def make_real_set(work: Path, real: Path, seed: int) -> Path:
+    """The six real fragments as a set (built once under work/sets); prints how their true
+    poses were chained and how far the chain disagrees with the pairs outside the tree."""
+    points, motions, overlaps = read_real_fragments(real)
+    checks = check_real_motions(points, motions)
+    poses, tree = chain_real_poses(motions, overlaps)
+    disagreement = {}
+    for (i, j), motion in motions.items():
+        if (i, j) not in tree:
+            metres, degrees = pose_error(np.linalg.inv(poses[i]) @ poses[j], motion,
+                                         points[j].mean(axis=0))
+            disagreement[f"{i}-{j}"] = {"metres": metres, "degrees": degrees}
+    print(f"real set: true poses chained over pairs {', '.join(f'{i}-{j}' for i, j in tree)} "
+          f"(world: fragment {REAL_FRAGMENTS[0]}); the {len(disagreement)} other pairs' gt.txt "
+          f"agree within {max(d['metres'] for d in disagreement.values()):.1e} m and "
+          f"{max(d['degrees'] for d in disagreement.values()):.1e} degrees", flush=True)
+    folder = work / "sets" / "real_redkitchen"
+    if not (folder / TRUTH_FILE).is_file():
+        clouds = [o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[i]))
+                  for i in REAL_FRAGMENTS]
+        write_set(folder, "real redkitchen", clouds, [poses[i] for i in REAL_FRAGMENTS],
+                  [f"{REAL_SCENE}/cloud_bin_{i}" for i in REAL_FRAGMENTS],
+                  {"pairs_by_band": band_counts(REAL_FRAGMENTS, overlaps),
+                   "chain": [f"{i}-{j}" for i, j in tree], "gt_checks": checks,
+                   "chain_disagreement": disagreement}, set_rng(seed, folder.name), move=False)
+    return folder
+
+
+class TruthRegistration:
+    """Stands in for `register_global`: the true motion of whichever two fragments of the
+    set it is given (recognised by their points), counting its calls."""
+
+    def __init__(self, truth: TruthSet):
+        self.truth, self.calls = truth, 0
+
+    def __call__(self, backend: str, source: o3d.geometry.PointCloud,
+                 target: o3d.geometry.PointCloud, config: Any
+                 ) -> o3d.pipelines.registration.RegistrationResult:
+        """The result the back-end would return if it were always right."""
+        try:
+            s, t = (self.truth.fingerprints[points_digest(c)] for c in (source, target))
+        except KeyError:
+            raise RuntimeError(f"the truth back-end got a cloud that is none of the fragments "
+                               f"of {self.truth.folder}") from None
+        self.calls += 1
+        result = o3d.pipelines.registration.RegistrationResult()
+        result.transformation, result.fitness = self.truth.relative(s, t), 1.0
+        return result
+
+
+@contextlib.contextmanager
+def registration_by(backend: str, truth: TruthSet) -> Iterator[TruthRegistration | None]:
+    """For TRUTH, the pipeline's global registration patched to answer with the truth (this
+    process, this block only); nothing changed for a real back-end."""
+    if backend != TRUTH:
+        yield None
+        return
+    oracle = TruthRegistration(truth)
+    with mock.patch.object(registration, "register_global", oracle):
+        yield oracle
+
+
+def best_alignment(estimated: Sequence[np.ndarray], truth: TruthSet,
+                   fragments: Sequence[int]) -> tuple[list[tuple[float, float]], int]:
+    """Per placed fragment its (metres, degrees) error under the alignment of estimated to
+    true poses that places most fragments within tolerance (then: lowest ATE), and that
+    number. Candidates: each fragment as the anchor, and the Umeyama fit of the centroids
+    each anchor places (3 or more)."""
+    true = [truth.poses[f] for f in fragments]
+    centres = [truth.centres[f] for f in fragments]
+
+    def errors(alignment: np.ndarray) -> list[tuple[float, float]]:
+        return [pose_error(alignment @ e, g, c) for e, g, c in zip(estimated, true, centres)]
+
+    def within(alignment: np.ndarray) -> list[bool]:
+        return [m <= PLACED_METRES and d <= PLACED_DEGREES for m, d in errors(alignment)]
+
+    def score(alignment: np.ndarray) -> tuple[int, float]:
+        return sum(within(alignment)), -float(np.mean([m ** 2 for m, _ in errors(alignment)]))
+
+    def centroids(poses: Sequence[np.ndarray], keep: Sequence[bool]) -> np.ndarray:
+        return np.array([p[:3, :3] @ c + p[:3, 3] for p, c, k in zip(poses, centres, keep) if k])
+
+    anchors = [g @ np.linalg.inv(e) for e, g in zip(estimated, true)]
+    candidates = anchors + [rigid_alignment(centroids(estimated, within(a)),
+                                            centroids(true, within(a)))
+                            for a in anchors if sum(within(a)) >= 3]
+    best = max(candidates, key=score)
+    return errors(best), sum(within(best))
+
+
+def evaluate_run(out: Path, report: dict, truth: TruthSet) -> dict[str, Any]:
+    """The figures of one finished reconstruction of a set against its truth."""
+    registered = report["stages"]["registration"]
+    fragments = registered["fragments_in_graph"]
+    graph = read_pose_graph(out / REFINED_POSE_GRAPH_OPTIMIZED)
+    errors, within = best_alignment([np.asarray(n.pose) for n in graph.nodes], truth, fragments)
+    wrong = []
+    for edge in graph.edges:
+        s, t = fragments[edge.source_node_id], fragments[edge.target_node_id]
+        metres, degrees = pose_error(np.asarray(edge.transformation), truth.relative(s, t),
+                                     truth.centres[s])
+        if metres > PLACED_METRES or degrees > PLACED_DEGREES:
+            wrong.append({"source": s, "target": t, "cm": round(100 * metres, 1),
+                          "degrees": round(degrees, 2)})
+    return {"fragments": len(truth.poses), "placed": len(fragments),
+            "within_tolerance": within,
+            "ate_rmse": float(np.sqrt(np.mean([m ** 2 for m, _ in errors]))),
+            "fragment_errors": [{"fragment": f, "cm": round(100 * m, 2), "degrees": round(d, 3)}
+                                for f, (m, d) in zip(fragments, errors)],
+            "edges": len(graph.edges), "wrong_edges_kept": len(wrong), "wrong_edges": wrong,
+            "not_placed": len(registered["fragments_not_placed"]),
+            "fragments_not_placed": registered["fragments_not_placed"]}
+
+
+def run_on_set(truth: TruthSet, backend: str, config: dict, work: Path) -> dict[str, Any]:
+    """Reconstruct the set with `backend` (TRUTH: the oracle, always afresh, so that it
+    answers every pair itself) and evaluate it; a run that stops with an error is a row with
+    that error."""
+    out = work / "runs" / truth.folder.name / ("truth" if backend == TRUTH else backend)
+    if backend == TRUTH:
+        shutil.rmtree(out, ignore_errors=True)
+    settings = {**config, "global_registration": "fpfh-ransac" if backend == TRUTH else backend}
+    start = time.perf_counter()
+    with registration_by(backend, truth) as oracle:
+        try:
+            report = reconstruct(truth.folder, out, settings, progress=True)
+        except ValueError as error:
+            return {"fragments": len(truth.poses),
+                    "failed": str(error).replace(str(truth.folder), truth.folder.name),
+                    "seconds": time.perf_counter() - start}
+    seconds = time.perf_counter() - start
+    if oracle is not None and oracle.calls == 0:
+        raise RuntimeError("the truth back-end was never asked: the pipeline no longer calls "
+                           "registration.register_global; update registration_by")
+    stages = report["stages"]
+    return {**evaluate_run(out, report, truth), "seconds": seconds,
+            "registration_seconds": sum(stages[s]["seconds"] for s in REGISTRATION_STAGES)}
+
+
+def markdown(results: dict[str, dict]) -> str:
+    """One row per set and back-end."""
+    lines = ["| set | fragments | pairs >30 / 10-30 / <10 % | back-end | placed within "
+             f"{100 * PLACED_METRES:.0f} cm, {PLACED_DEGREES:.0f} deg | ATE (m) | wrong edges "
+             "kept / edges | not placed | seconds (registration / all) |", "|" + "---|" * 9]
+    for name, entry in results.items():
+        bands = " / ".join(map(str, entry["about"]["pairs_by_band"]))
+        for backend, row in entry["rows"].items():
+            head = f"| {name} | {row['fragments']} | {bands} | {backend} |"
+            if "unavailable" in row or "failed" in row:
+                reason = (f"unavailable: {row['unavailable']}" if "unavailable" in row
+                          else f"failed: {row['failed'].split(';')[0]}")
+                lines.append(f"{head} {reason} |" + " |" * 4)
+                continue
+            lines.append(f"{head} {row['within_tolerance']} of {row['fragments']} | "
+                         f"{row['ate_rmse']:.3f} | {row['wrong_edges_kept']} / {row['edges']} | "
+                         f"{row['not_placed']} | {row['registration_seconds']:.1f} / "
+                         f"{row['seconds']:.1f} |")
+    return "\n".join(lines)
+
+
+def verdicts(results: dict[str, dict]) -> list[str]:
+    """Per set: does geotransformer place at least as many fragments within tolerance as
+    each classical back-end that has a result?"""
+    lines = []
+    for name, entry in results.items():
+        rows = entry["rows"]
+        learned = rows.get("geotransformer", {}).get("within_tolerance")
+        if learned is None:
+            lines.append(f"{name}: geotransformer has no result")
+            continue
+        others = {b: r.get("within_tolerance", "failed" if "failed" in r else "unavailable")
+                  for b, r in rows.items() if b not in ("geotransformer", TRUTH)}
+        verdict = ("at least as many as" if all(learned >= n for n in others.values()
+                                                if isinstance(n, int)) else "FEWER than")
+        lines.append(f"{name}: geotransformer places {learned} within tolerance, {verdict} "
+                     f"{', '.join(f'{b} {n}' for b, n in others.items())} "
+                     f"(truth: {rows[TRUTH].get('within_tolerance', 'failed')})")
+    return lines
+
+
+def benchmark_unordered(args: argparse.Namespace, config: dict) -> None:
+    """Build the sets, run every back-end and the truth on each, print and write the results."""
+    work = args.work / "unordered"
+    folders = make_synthetic_sets(work, args.sequences, args.frames or 500, args.seed)
+    if args.real.is_dir():
+        folders.insert(0, make_real_set(work, args.real, args.seed))
+    else:
+        print(f"real set left out: {args.real} is not a folder", flush=True)
+    results: dict[str, dict] = {}
+    for folder in folders:
+        truth = load_set(folder)
+        rows: dict[str, dict] = {}
+        for backend in [TRUTH, *args.backends]:
+            reason = None if backend == TRUTH else backend_unavailable(backend, config)
+            rows[backend] = ({"fragments": len(truth.poses), "unavailable": reason} if reason
+                             else run_on_set(truth, backend, config, work))
+            print(f"{truth.name} {backend}: {rows[backend].get('within_tolerance', '-')} of "
+                  f"{len(truth.poses)} within tolerance", flush=True)
+        results[truth.name] = {"folder": str(folder), "about": truth.about, "rows": rows}
+    output = {"truth": TRUTH_NOTE, "tolerance": {"metres": PLACED_METRES,
+                                                 "degrees": PLACED_DEGREES}, "sets": results}
+    print(markdown(results) if args.markdown else json.dumps(output, indent=1))
+    print(TRUTH_NOTE)
+    print("\n".join(verdicts(results)))
+    if args.output:
+        args.output.write_text(json.dumps(output, indent=1) + "\n")
