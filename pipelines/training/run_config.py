@@ -3,12 +3,13 @@ RUN_DIR/config.json so a run folder says how it was made and `--resume` can chec
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
 from dataclasses import dataclass
 from pathlib import Path
 
 from o3d_geotr.config import GeoTransformerConfig, config_from_dict, get_config
+from pipelines.json_files import read_json_object
+
 from .augmentation import AugmentConfig
 from .losses import LossConfig
 
@@ -93,14 +94,7 @@ def resolve_config(spec: str | os.PathLike) -> tuple[GeoTransformerConfig, dict]
     path = Path(spec)
     if not (str(spec).endswith(".json") or path.is_file()):
         return check_model_config(get_config(str(spec))), {}
-    if not path.is_file():
-        raise ValueError(f"config file not found: {path}")
-    try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path} is not valid JSON ({err})") from None
-    if not isinstance(data, dict):
-        raise ValueError(f"{path}: expected a JSON object")
+    data = read_json_object(path, "config file")
     training = data.get("training", {}) if "model" in data else {}
     model = data["model"] if "model" in data else data
     if isinstance(model, str):
