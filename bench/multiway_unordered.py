@@ -22,7 +22,8 @@ run the same pipeline. Figures, with fragment errors measured at each fragment's
   placed fragment in turn, and refitted on the fragments it places);
 - ATE: RMSE of the centroid errors of all placed fragments under that alignment;
 - wrong edges kept: edges of the final pose graph whose relative pose is off the truth by
-  more than the same tolerance;
+  more than the same tolerance, and of them those that the other edges contradict (right
+  back-end answers that passed the weak-edge rule link its two fragments);
 - not placed: report.json's `fragments_not_placed`;
 - seconds: of the stages the back-end drives (registration, optimisation, refinement), and
   of the whole reconstruction (with the scene and its preview).
@@ -368,10 +369,34 @@ def best_alignment(estimated: Sequence[np.ndarray], truth: TruthSet,
     return errors(best), sum(within(best))
 
 
+def is_right(transformation: np.ndarray, truth: TruthSet, s: int, t: int) -> bool:
+    """Whether an s -> t motion is within tolerance of the truth (at s's centroid)."""
+    metres, degrees = pose_error(np.asarray(transformation), truth.relative(s, t), truth.centres[s])
+    return metres <= PLACED_METRES and degrees <= PLACED_DEGREES
+
+
+def right_edges_connect(candidates: Sequence[dict], truth: TruthSet, s: int, t: int) -> bool:
+    """Whether the right back-end answers that passed the weak-edge rule, other than s-t's
+    own, link s and t: then they contradict any wrong s-t edge."""
+    linked = {s}
+    right = [(e["source"], e["target"]) for e in candidates
+             if (e["source"], e["target"]) != (s, t)
+             and is_right(np.asarray(e["transformation"]), truth, e["source"], e["target"])]
+    grown = True
+    while grown:
+        grown = False
+        for a, b in right:
+            if (a in linked) != (b in linked):
+                linked |= {a, b}
+                grown = True
+    return t in linked
+
+
 def evaluate_run(out: Path, report: dict, truth: TruthSet) -> dict[str, Any]:
     """The figures of one finished reconstruction of a set against its truth."""
     registered = report["stages"]["registration"]
     fragments = registered["fragments_in_graph"]
+    candidates = [e for e in registered["edges"] if e["kept"] or e["contradicted"]]
     graph = read_pose_graph(out / REFINED_POSE_GRAPH_OPTIMIZED)
     errors, within = best_alignment([np.asarray(n.pose) for n in graph.nodes], truth, fragments)
     wrong = []
@@ -381,13 +406,15 @@ def evaluate_run(out: Path, report: dict, truth: TruthSet) -> dict[str, Any]:
                                      truth.centres[s])
         if metres > PLACED_METRES or degrees > PLACED_DEGREES:
             wrong.append({"source": s, "target": t, "cm": round(100 * metres, 1),
-                          "degrees": round(degrees, 2)})
+                          "degrees": round(degrees, 2),
+                          "contradicted": right_edges_connect(candidates, truth, s, t)})
     return {"fragments": len(truth.poses), "placed": len(fragments),
             "within_tolerance": within,
             "ate_rmse": float(np.sqrt(np.mean([m ** 2 for m, _ in errors]))),
             "fragment_errors": [{"fragment": f, "cm": round(100 * m, 2), "degrees": round(d, 3)}
                                 for f, (m, d) in zip(fragments, errors)],
             "edges": len(graph.edges), "wrong_edges_kept": len(wrong), "wrong_edges": wrong,
+            "contradicted_wrong_edges_kept": sum(w["contradicted"] for w in wrong),
             "not_placed": len(registered["fragments_not_placed"]),
             "fragments_not_placed": registered["fragments_not_placed"]}
 
@@ -421,7 +448,8 @@ def markdown(results: dict[str, dict]) -> str:
     """One row per set and back-end."""
     lines = ["| set | fragments | pairs >30 / 10-30 / <10 % | back-end | placed within "
              f"{100 * PLACED_METRES:.0f} cm, {PLACED_DEGREES:.0f} deg | ATE (m) | wrong edges "
-             "kept / edges | not placed | seconds (registration / all) |", "|" + "---|" * 9]
+             "kept / of them contradicted / edges | not placed | seconds (registration / all) |",
+             "|" + "---|" * 9]
     for name, entry in results.items():
         bands = " / ".join(map(str, entry["about"]["pairs_by_band"]))
         for backend, row in entry["rows"].items():
@@ -432,7 +460,8 @@ def markdown(results: dict[str, dict]) -> str:
                 lines.append(f"{head} {reason} |" + " |" * 4)
                 continue
             lines.append(f"{head} {row['within_tolerance']} of {row['fragments']} | "
-                         f"{row['ate_rmse']:.3f} | {row['wrong_edges_kept']} / {row['edges']} | "
+                         f"{row['ate_rmse']:.3f} | {row['wrong_edges_kept']} / "
+                         f"{row['contradicted_wrong_edges_kept']} / {row['edges']} | "
                          f"{row['not_placed']} | {row['registration_seconds']:.1f} / "
                          f"{row['seconds']:.1f} |")
     return "\n".join(lines)

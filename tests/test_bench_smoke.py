@@ -168,7 +168,7 @@ def test_multiway_unordered_places_the_real_set_with_the_truth(tmp_path):
     truth = entry["rows"]["truth (oracle)"]
     assert truth["within_tolerance"] == truth["placed"] == 6          # the truth places them all
     assert truth["not_placed"] == truth["wrong_edges_kept"] == 0
-    assert {"ate_rmse", "wrong_edges_kept", "edges", "not_placed", "fragments_not_placed",
+    assert {"ate_rmse", "wrong_edges_kept", "contradicted_wrong_edges_kept", "edges", "not_placed", "fragments_not_placed",
             "seconds", "registration_seconds"} <= set(entry["rows"]["fpfh-ransac"])
     assert entry["about"]["chain"] and len(entry["about"]["chain_disagreement"]) == 9
     assert max(d["metres"] for d in entry["about"]["chain_disagreement"].values()) < 1e-6

@@ -1,13 +1,13 @@
-"""Cycle consistency: a wrong pairwise edge that its loops contradict is rejected; correct
-edges, edges in no loop and an ambiguous single bad loop are kept."""
+"""Consensus of pairwise edges (fragment folders): edges the placement most edges agree on
+contradicts are rejected, an edge that only an unconfirmed rival contradicts is rejected with
+it, and correct or merely noisy edge sets keep everything."""
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipelines.reconstruction.consistency import CYCLE_TOLERANCE, contradicted_edges
+from pipelines.reconstruction.consistency import CYCLE_TOLERANCE, contradicted_edges, deviation
 
 
-def _edges(n_fragments: int, seed: int = 0) -> list[dict]:
-    """Every pair s < t of fragments in random poses, with its true s -> t transformation."""
+def _poses(n_fragments: int, seed: int = 0) -> list[np.ndarray]:
     rng = np.random.default_rng(seed)
     poses = []
     for _ in range(n_fragments):
@@ -15,7 +15,13 @@ def _edges(n_fragments: int, seed: int = 0) -> list[dict]:
         pose[:3, :3] = Rotation.from_rotvec(rng.normal(0, 0.5, 3)).as_matrix()
         pose[:3, 3] = rng.normal(0, 1, 3)
         poses.append(pose)
-    return [{"source": s, "target": t, "kept": True,
+    return poses
+
+
+def _edges(n_fragments: int, seed: int = 0) -> list[dict]:
+    """Every pair s < t of fragments in random poses, with its true s -> t transformation."""
+    poses = _poses(n_fragments, seed)
+    return [{"source": s, "target": t, "kept": True, "overlap": 0.5,
              "transformation": np.linalg.inv(poses[t]) @ poses[s]}
             for s in range(n_fragments) for t in range(s + 1, n_fragments)]
 
@@ -26,24 +32,55 @@ def _shifted(edge: dict, metres: float) -> dict:
     return {**edge, "transformation": moved @ edge["transformation"]}
 
 
-def test_a_wrong_edge_among_correct_ones_is_rejected():
-    edges = _edges(5)
+def _centres(n: int) -> list[np.ndarray]:
+    return [np.zeros(3)] * n
+
+
+def test_wrong_edges_among_correct_ones_are_rejected():
+    edges = _edges(6)
     edges[0] = _shifted(edges[0], 1.5)                      # 0 -> 1 matched the wrong place
-    rejected = contradicted_edges(edges)
-    assert list(rejected) == [0]
-    assert rejected[0].startswith("contradicted by 3 of the 3 loops it closes")
+    edges[7] = _shifted(edges[7], -2.0)                     # and 1 -> 4 too
+    rejected = contradicted_edges(edges, _centres(6))
+    assert sorted(rejected) == [0, 7]
+    assert all(reason.startswith("contradicted: off the placement that 13 other edges agree on")
+               for reason in rejected.values())
 
 
-def test_small_errors_pass_and_correct_sets_keep_everything():
-    edges = _edges(5)
-    assert contradicted_edges(edges) == {}
-    noisy = [_shifted(e, 0.3 * CYCLE_TOLERANCE) for e in edges]   # each a little off
-    assert contradicted_edges(noisy) == {}
+def test_correct_and_noisy_sets_keep_everything():
+    edges = _edges(6)
+    assert contradicted_edges(edges, _centres(6)) == {}
+    noisy = [_shifted(e, (-1) ** k * 0.4 * CYCLE_TOLERANCE) for k, e in enumerate(edges)]
+    assert contradicted_edges(noisy, _centres(6)) == {}
 
 
-def test_one_bad_loop_cannot_name_its_wrong_edge_and_unlooped_edges_stay():
-    edges = [e for e in _edges(4) if (e["source"], e["target"]) in ((0, 1), (1, 2), (0, 2),
-                                                                     (2, 3))]
+def test_an_unconfirmed_edge_that_a_rival_contradicts_goes_with_it():
+    """One bad triangle cannot say which edge is wrong: its three edges go, the edge that no
+    other edge contradicts (2-3) stays."""
+    edges = [e for e in _edges(4) if (e["source"], e["target"]) in ((0, 1), (0, 2), (1, 2), (2, 3))]
     edges[0] = _shifted(edges[0], 1.5)
-    assert contradicted_edges(edges) == {}
-    assert contradicted_edges([e for e in edges if e["kept"]][:1]) == {}
+    rejected = contradicted_edges(edges, _centres(4))
+    assert sorted(rejected) == [0, 1, 2]
+    assert sum(reason.startswith("contradicted") for reason in rejected.values()) == 1
+    assert sum(reason.startswith("ambiguous") for reason in rejected.values()) == 2
+
+
+def test_rejected_edges_are_not_counted_and_results_are_deterministic():
+    edges = _edges(5)
+    edges[3] = _shifted(edges[3], 1.0)
+    dropped = [{**e, "kept": False} if k == 5 else e for k, e in enumerate(edges)]
+    first = contradicted_edges(dropped, _centres(5))
+    assert first == contradicted_edges(dropped, _centres(5))
+    assert 5 not in first and list(first) == [3]
+
+
+def test_deviation_is_measured_at_the_fragment_not_its_frame_origin():
+    """A 2 degree error of a fragment 10 m from its frame origin moves its points by ~4 cm
+    at its centroid, not 35 cm."""
+    turn = np.identity(4)
+    turn[:3, :3] = Rotation.from_euler("z", 2, degrees=True).as_matrix()
+    centre = np.array([10.0, 0.0, 0.0])
+    about_centre = np.identity(4)
+    about_centre[:3, 3] = centre - turn[:3, :3] @ centre
+    about_centre[:3, :3] = turn[:3, :3]
+    assert deviation(about_centre, np.identity(4), centre) < 0.05
+    assert deviation(turn, np.identity(4), centre) > 0.3

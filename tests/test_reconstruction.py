@@ -329,3 +329,16 @@ def test_every_fragment_left_out_is_named_with_its_reason():
     assert reasons[3].startswith("its kept edges link it only to fragment(s) [4], outside")
     assert reasons[5] == ("no pair of it passed the weak-edge rule (best: with fragment 2, "
                           "overlap 0.200 < min_overlap_ratio 0.3)")
+
+
+def test_a_fragment_whose_registrations_were_contradicted_is_named_so():
+    from pipelines.reconstruction.registration import largest_component, not_placed_reasons
+    edges = [{"source": 0, "target": 1, "kept": True, "overlap": 0.6, "reason": "overlap 0.600"},
+             {"source": 1, "target": 2, "kept": False, "overlap": 0.5, "contradicted": True,
+              "reason": "contradicted: off the placement that 1 other edges agree on by 2.00 m"},
+             {"source": 0, "target": 2, "kept": False, "overlap": 0.1,
+              "reason": "overlap 0.100 < min_overlap_ratio 0.3"}]
+    nodes = largest_component(3, edges)
+    assert not_placed_reasons(3, nodes, edges) == {2: (
+        "its registrations that passed the weak-edge rule contradict the others (best: with "
+        "fragment 1, contradicted: off the placement that 1 other edges agree on by 2.00 m)")}

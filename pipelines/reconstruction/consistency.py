@@ -1,16 +1,31 @@
-"""Cycle consistency of pairwise registrations: edges that their triangles contradict.
+"""Consistent edges of an unordered fragment set: the placement most pairwise registrations
+agree on, and the edges that nothing confirms.
 
-Three fragments i < j < k with kept edges i->j, j->k and i->k close a loop: composed, the
-first two must give the third. A wrong edge (a registration that matched the wrong part of a
-repetitive scene) breaks every loop it is part of, while a correct edge closes most of its
-loops. Greedily, the edge whose loops contradict it most (more contradicting than closing
-loops) is rejected, and the loops are counted again without it, until no edge is
-contradicted more than it is supported. An edge in no loop keeps its verdict (nothing
-contradicts it), and so do edges that only their shared loops contradict (one bad triangle
-cannot say which of its three edges is wrong; the line-process optimisation decides). This
-is the triangle form of cycle-consistency edge pruning (Zach, Klopschitz & Pollefeys 2010);
-it matters where no odometry chain holds the graph together (fragment folders), which the
-line-process optimisation needs to tell loop closures apart.
+Without an odometry chain (a fragment folder) every edge is a back-end answer, and a wrong
+one -- a registration that matched the wrong wall of a box-shaped room -- passes the weak-edge
+rule as easily as a right one. Right edges agree with each other (they compose into one
+placement of the fragments); wrong ones agree with nothing. So, as in RANSAC over spanning
+trees (the consensus form of cycle-consistency pruning: Zach, Klopschitz & Pollefeys 2010;
+Huber & Hebert 2003):
+
+1. Hypotheses: spanning forests of the candidate edges, grown by Kruskal's rule in one
+   order of trust (edges in more closed triangles first, then larger overlap) and in
+   `HYPOTHESES` seeded random orders. Each places the fragments along its tree.
+2. An edge agrees with a placement if its motion and the placement's move the source
+   fragment's centroid and a point 1 m from it within `CYCLE_TOLERANCE` metres of each other
+   (times the square root of the tree path's length: answers before ICP are a few
+   centimetres off on each edge, and the errors add up along a path; wrong edges are off by
+   decimetres to metres).
+3. The hypothesis with the most agreeing edges (ties: the larger summed overlap) wins and is
+   refitted on its agreeing edges until that set stops changing (as LO-RANSAC does).
+4. Every edge that disagrees is rejected.
+5. A rejected edge competes with the tree path it contradicts. Where that path crosses a
+   bridge of the agreeing edges (an edge no loop of agreeing edges confirms), the bridge has
+   no more support than its rival: one bad loop cannot say which of its edges is wrong, so the
+   bridge is rejected too and the fragments beyond it are not placed through it.
+
+The line-process optimisation that follows then works on edges that agree with each other;
+on RGB-D sequences the odometry chain plays this part and this module is not used.
 """
 from __future__ import annotations
 
@@ -18,54 +33,186 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from .odometry import transform_deviation
+from ..evaluation.pairs import rotation_error_degrees
 
-# How far the composed loop may move points 1 m from the origin (metres): a back-end's answer
-# before ICP may be a few centimetres off on each edge; a wrong edge is off by decimetres.
+# How far two motions of one edge may move the source's points (metres, at its centroid plus
+# the rotation angle at 1 m) per sqrt(edge on the path): a back-end's answer before ICP may
+# be a few centimetres off; a wrong edge is off by decimetres.
 CYCLE_TOLERANCE = 0.25
+HYPOTHESES = 200            # seeded random spanning forests, beside the ordered one
+REFITS = 5                  # refits of the winning hypothesis on its agreeing edges
+SEED = 0
 
 
-def _loop_errors(edges: dict[tuple[int, int], np.ndarray]
-                 ) -> dict[tuple[int, int], list[float]]:
-    """For every edge, the cycle errors of the triangles it closes with two other edges."""
-    nodes = sorted({n for pair in edges for n in pair})
-    errors: dict[tuple[int, int], list[float]] = {pair: [] for pair in edges}
-    for a, i in enumerate(nodes):
-        for b, j in enumerate(nodes[a + 1:], a + 1):
-            if (i, j) not in edges:
+class _Forest:
+    """A spanning forest of some edges: parent links, depths and node poses per component."""
+
+    def __init__(self, n_nodes: int, motions: dict[tuple[int, int], np.ndarray],
+                 tree: Sequence[tuple[int, int]]):
+        neighbours: dict[int, list[tuple[int, np.ndarray]]] = {i: [] for i in range(n_nodes)}
+        for s, t in tree:
+            motion = motions[(s, t)]                  # s -> t
+            neighbours[s].append((t, motion))
+            neighbours[t].append((s, np.linalg.inv(motion)))
+        self.poses = [np.identity(4) for _ in range(n_nodes)]       # node -> component root
+        self.parent, self.depth, self.root = [-1] * n_nodes, [0] * n_nodes, [-1] * n_nodes
+        for start in range(n_nodes):
+            if self.root[start] >= 0:
                 continue
-            for k in nodes[b + 1:]:
-                if (j, k) in edges and (i, k) in edges:
-                    composed = edges[(j, k)] @ edges[(i, j)]
-                    error = transform_deviation(composed, edges[(i, k)])
-                    for pair in ((i, j), (j, k), (i, k)):
-                        errors[pair].append(error)
-    return errors
+            self.root[start], frontier = start, [start]
+            while frontier:
+                node = frontier.pop()
+                for other, motion in neighbours[node]:    # motion: node -> other
+                    if self.root[other] < 0:
+                        self.root[other], self.parent[other] = start, node
+                        self.depth[other] = self.depth[node] + 1
+                        self.poses[other] = self.poses[node] @ np.linalg.inv(motion)
+                        frontier.append(other)
+
+    def path(self, s: int, t: int) -> list[tuple[int, int]]:
+        """The tree edges (as (child, parent)) between s and t of one component."""
+        up_s, up_t = [], []
+        while self.depth[s] > self.depth[t]:
+            up_s.append((s, self.parent[s]))
+            s = self.parent[s]
+        while self.depth[t] > self.depth[s]:
+            up_t.append((t, self.parent[t]))
+            t = self.parent[t]
+        while s != t:
+            up_s.append((s, self.parent[s]))
+            up_t.append((t, self.parent[t]))
+            s, t = self.parent[s], self.parent[t]
+        return up_s + up_t
+
+    def relative(self, s: int, t: int) -> np.ndarray:
+        """The s -> t motion this placement implies."""
+        return np.linalg.inv(self.poses[t]) @ self.poses[s]
 
 
-def contradicted_edges(edges: Sequence[dict[str, Any]], tolerance: float = CYCLE_TOLERANCE
-                       ) -> dict[int, str]:
-    """Indices into `edges` (kept ones; source -> target transformations) that their loops
-    contradict, each with the reason; rejected in the order found."""
-    kept = {(e["source"], e["target"]): np.asarray(e["transformation"])
-            for e in edges if e["kept"]}
-    index = {(e["source"], e["target"]): n for n, e in enumerate(edges) if e["kept"]}
+def deviation(a: np.ndarray, b: np.ndarray, centre: np.ndarray) -> float:
+    """How far motions `a` and `b` move the point `centre` apart, plus their rotation angle
+    (radians) times 1 m: metres, independent of where the fragment's frame origin lies."""
+    return (float(np.linalg.norm((a[:3, :3] - b[:3, :3]) @ centre + a[:3, 3] - b[:3, 3]))
+            + float(np.radians(rotation_error_degrees(a, b))))
+
+
+class _Components:
+    """Union-find over nodes 0..n-1."""
+
+    def __init__(self, n_nodes: int):
+        self.root = list(range(n_nodes))
+
+    def find(self, i: int) -> int:
+        while self.root[i] != i:
+            self.root[i] = self.root[self.root[i]]
+            i = self.root[i]
+        return i
+
+    def join(self, s: int, t: int) -> bool:
+        """Join the components of s and t; False if they were one already."""
+        a, b = self.find(s), self.find(t)
+        self.root[a] = b
+        return a != b
+
+
+def _kruskal(n_nodes: int, order: Sequence[tuple[int, int]]) -> list[tuple[int, int]]:
+    """The spanning forest that takes each edge of `order` that joins two components."""
+    components = _Components(n_nodes)
+    return [(s, t) for s, t in order if components.join(s, t)]
+
+
+def _triangle_counts(pairs: Sequence[tuple[int, int]]) -> dict[tuple[int, int], int]:
+    """For each edge, how many triangles it closes with two other edges."""
+    linked: dict[int, set[int]] = {}
+    for s, t in pairs:
+        linked.setdefault(s, set()).add(t)
+        linked.setdefault(t, set()).add(s)
+    return {(s, t): len(linked[s] & linked[t]) for s, t in pairs}
+
+
+class _Hypotheses:
+    """Scores placements of one candidate edge set."""
+
+    def __init__(self, n_nodes: int, motions: dict[tuple[int, int], np.ndarray],
+                 overlaps: dict[tuple[int, int], float], centres: Sequence[np.ndarray],
+                 tolerance: float):
+        self.n, self.motions, self.overlaps = n_nodes, motions, overlaps
+        self.centres, self.tolerance = centres, tolerance
+
+    def errors(self, forest: _Forest) -> dict[tuple[int, int], tuple[float, float]]:
+        """Per edge: its deviation from the placement and the tolerance on its path."""
+        out = {}
+        for (s, t), motion in self.motions.items():
+            hops = max(len(forest.path(s, t)), 1)
+            out[(s, t)] = (deviation(motion, forest.relative(s, t), self.centres[s]),
+                           self.tolerance * np.sqrt(hops))
+        return out
+
+    def evaluate(self, order: Sequence[tuple[int, int]]) -> tuple[tuple[int, float], _Forest,
+                                                                  set[tuple[int, int]]]:
+        forest = _Forest(self.n, self.motions, _kruskal(self.n, order))
+        agreeing = {pair for pair, (error, limit) in self.errors(forest).items() if error <= limit}
+        return (len(agreeing), sum(self.overlaps[p] for p in agreeing)), forest, agreeing
+
+    def best(self) -> tuple[_Forest, set[tuple[int, int]]]:
+        pairs = sorted(self.motions)
+        triangles = _triangle_counts(pairs)
+        trusted = sorted(pairs, key=lambda p: (-triangles[p], -self.overlaps[p], p))
+        rng = np.random.default_rng(SEED)
+        orders = [trusted] + [[pairs[k] for k in rng.permutation(len(pairs))]
+                              for _ in range(HYPOTHESES if len(pairs) >= self.n else 0)]
+        score, forest, agreeing = max((self.evaluate(order) for order in orders),
+                                      key=lambda result: result[0])
+        for _ in range(REFITS):
+            refit = self.evaluate(sorted(agreeing, key=lambda p: (-self.overlaps[p], p))
+                                  + [p for p in trusted if p not in agreeing])
+            if refit[0] <= score:
+                break
+            score, forest, agreeing = refit
+        return forest, agreeing
+
+
+def _bridges(n_nodes: int, pairs: set[tuple[int, int]],
+             candidates: Sequence[tuple[int, int]]) -> set[tuple[int, int]]:
+    """The `candidates` (edges of `pairs`) without which their two ends are disconnected."""
+    bridges = set()
+    for edge in candidates:
+        components = _Components(n_nodes)
+        for s, t in pairs:
+            if (s, t) != edge:
+                components.join(s, t)
+        if components.find(edge[0]) != components.find(edge[1]):
+            bridges.add(edge)
+    return bridges
+
+
+def contradicted_edges(edges: Sequence[dict[str, Any]], centres: Sequence[np.ndarray],
+                       tolerance: float = CYCLE_TOLERANCE) -> dict[int, str]:
+    """Indices into `edges` (the kept ones count; source -> target transformations between
+    fragments whose centroids, in their own frames, are `centres`) that the consensus
+    placement rejects, each with its reason."""
+    kept = {(e["source"], e["target"]): n for n, e in enumerate(edges) if e["kept"]}
+    if not kept:
+        return {}
+    motions = {pair: np.asarray(edges[n]["transformation"], dtype=float) for pair, n in kept.items()}
+    overlaps = {pair: float(edges[n].get("overlap") or 0.0) for pair, n in kept.items()}
+    hypotheses = _Hypotheses(len(centres), motions, overlaps, centres, tolerance)
+    forest, agreeing = hypotheses.best()
+    errors = hypotheses.errors(forest)
     rejected: dict[int, str] = {}
-    while True:
-        errors = _loop_errors(kept)
-        margins = {pair: sum(x > tolerance for x in loop) - sum(x <= tolerance for x in loop)
-                   for pair, loop in errors.items()}
-        ranked = sorted(margins, key=lambda pair: (margins[pair], max(errors[pair], default=0.0)),
-                        reverse=True)
-        if not ranked or margins[ranked[0]] <= 0:
-            return rejected
-        worst = ranked[0]
-        if len(ranked) > 1 and (margins[ranked[1]], max(errors[ranked[1]], default=0.0)) == (
-                margins[worst], max(errors[worst])):
-            return rejected           # tied: the same loops contradict both
-        loop = errors[worst]
-        bad = sum(x > tolerance for x in loop)
-        rejected[index[worst]] = (f"contradicted by {bad} of the {len(loop)} loops it closes "
-                                  f"(cycle error up to {max(loop):.2f} m at 1 m, tolerance "
-                                  f"{tolerance} m)")
-        del kept[worst]
+    for pair in sorted(set(kept) - agreeing):
+        error, limit = errors[pair]
+        rejected[kept[pair]] = (f"contradicted: off the placement that {len(agreeing)} other "
+                                f"edges agree on by {error:.2f} m (tolerance {limit:.2f} m)")
+    tree_pairs = {(min(c, p), max(c, p)) for c in range(len(centres))
+                  for p in [forest.parent[c]] if p >= 0}
+    bridges = _bridges(len(centres), agreeing, sorted(tree_pairs & agreeing))
+    for rival in sorted(set(kept) - agreeing):
+        for child, parent in forest.path(*rival):
+            bridge = (min(child, parent), max(child, parent))
+            if bridge in bridges and kept[bridge] not in rejected:
+                rejected[kept[bridge]] = (
+                    f"ambiguous: edge {rival[0]}-{rival[1]} contradicts it and no loop of "
+                    "agreeing edges confirms it, so nothing decides which of the two is wrong")
+    return rejected
+

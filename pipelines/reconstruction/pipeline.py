@@ -59,7 +59,7 @@ PAIR_CACHE = "cache/pairs"
 PIPELINE_VERSION = "2"
 # Per stage, bumped when that stage's results change for the same settings, so that runs made
 # before resume from the stage before it.
-STAGE_VERSIONS = {"fragments": 6, "registration": 7, "frames": 6}
+STAGE_VERSIONS = {"fragments": 6, "registration": 8, "frames": 6}
 
 class _Run:
     """State shared by the stages of one `reconstruct` call."""
@@ -219,6 +219,8 @@ def register(run: _Run) -> dict[str, Any]:
             "loop_closures_rejected": sum(not e["kept"] for e in loops),
             "edges": [{"source": e["source"], "target": e["target"], "kind": e["kind"],
                        "kept": e["kept"], "reason": e["reason"],
+                       "contradicted": bool(e.get("contradicted")),
+                       "transformation": np.asarray(e["transformation"]).round(6).tolist(),
                        "overlap": e.get("overlap"), "fitness": e.get("fitness"),
                        "inlier_rmse": e.get("inlier_rmse"),
                        "weakest_direction": e.get("weakest_direction"),

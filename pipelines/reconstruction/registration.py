@@ -118,8 +118,9 @@ def register_loop_closure_pair(paths: Sequence[Path],
 def not_placed_reasons(n_nodes: int, nodes: Sequence[int], edges: Sequence[dict[str, Any]]
                        ) -> dict[int, str]:
     """Why each fragment outside `nodes` (the largest connected set) is not placed: no pair
-    of it passed the weak-edge rule (with its best pair's verdict), or its kept edges link it
-    only to other fragments outside the set."""
+    of it passed the weak-edge rule, or those that did were contradicted (`consistency.py`;
+    with its best pair's verdict), or its kept edges link it only to other fragments outside
+    the set."""
     reasons = {}
     for i in sorted(set(range(n_nodes)) - set(nodes)):
         own = [e for e in edges if i in (e["source"], e["target"])]
@@ -128,11 +129,13 @@ def not_placed_reasons(n_nodes: int, nodes: Sequence[int], edges: Sequence[dict[
             reasons[i] = (f"its kept edges link it only to fragment(s) {linked}, outside the "
                           f"largest connected set of {len(nodes)} fragments")
             continue
-        scored = [e for e in own if e.get("overlap") is not None]
+        contradicted = [e for e in own if e.get("contradicted")]
+        scored = contradicted or [e for e in own if e.get("overlap") is not None]
         best = max(scored, key=lambda e: e["overlap"]) if scored else None
-        reasons[i] = ("no pair of it passed the weak-edge rule" + (
+        reasons[i] = ("its registrations that passed the weak-edge rule contradict the others"
+                      if contradicted else "no pair of it passed the weak-edge rule") + (
             f" (best: with fragment {best['source'] + best['target'] - i}, {best['reason']})"
-            if best else ""))
+            if best else "")
     return reasons
 
 
@@ -217,8 +220,9 @@ def register_fragments(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Poin
     it (fragment folders) consecutive pairs go to the back-end too. A fragment none of whose
     pairs passes the weak-edge rule cannot be placed: the graph holds the largest connected
     set of fragments (all of them for RGB-D input, which odometry edges connect). Without
-    odometry, an edge that the loops it closes contradict is rejected (`consistency.py`). A sequence
-    that makes one fragment has nothing to register: its graph is that fragment alone.
+    odometry, the edges that the placement most of them agree on contradicts are rejected
+    (`consistency.py`). A sequence that makes one fragment has nothing to register: its graph
+    is that fragment alone.
     """
     verification = verification_clouds(clouds, config.registration.voxel_size)
     edges = []
@@ -230,12 +234,17 @@ def register_fragments(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Poin
             edges.append(register_loop_closure_pair(paths, clouds, verification, s, t,
                                                      config, cache))
         on_pair()
-    if odometry_init is None:        # no odometry chain: loops must vouch for the edges
-        for n, reason in contradicted_edges(edges).items():
-            edges[n] = {**edges[n], "kept": False, "reason": reason}
+    if odometry_init is None:        # no odometry chain: the edges must agree with each other
+        centres = [np.asarray(cloud.get_center()) for cloud in clouds]
+        for n, reason in contradicted_edges(edges, centres).items():
+            edges[n] = {**edges[n], "kept": False, "reason": reason, "contradicted": True}
     nodes = largest_component(len(paths), edges)
     if len(nodes) < 2 and len(paths) > 1:
+        contradicted = sum(bool(e.get("contradicted")) for e in edges)
+        why = (f"{contradicted} pair(s) passed the weak-edge rule but contradict each other "
+               "and no loop of agreeing pairs decides between them" if contradicted else
+               "every pair failed the weak-edge rule")
         raise ValueError(f"no two of the {len(paths)} fragments in {paths[0].parent} could be "
-                         "registered (every pair failed the weak-edge rule); lower "
-                         "min_overlap_ratio, try another back-end or check the input")
+                         f"registered ({why}); lower min_overlap_ratio, try another back-end "
+                         "or check the input")
     return build_pose_graph(nodes, edges, chain_poses(nodes, edges)), edges, nodes
