@@ -4,7 +4,8 @@ it, and correct or merely noisy edge sets keep everything."""
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipelines.reconstruction.consistency import CYCLE_TOLERANCE, contradicted_edges, deviation
+from pipelines.reconstruction.consistency import (CYCLE_TOLERANCE, contradicted_edges, deviation,
+                                                  edges_off_placement)
 
 
 def _poses(n_fragments: int, seed: int = 0) -> list[np.ndarray]:
@@ -84,3 +85,27 @@ def test_deviation_is_measured_at_the_fragment_not_its_frame_origin():
     about_centre[:3, :3] = turn[:3, :3]
     assert deviation(about_centre, np.identity(4), centre) < 0.05
     assert deviation(turn, np.identity(4), centre) > 0.3
+
+
+def test_a_third_of_wrong_edges_among_noisy_right_ones_are_all_found():
+    """30 fragments, every pair registered, each answer a few centimetres off and 100 of the
+    435 answers 1-3 m off: exactly those 100 are rejected. (An answer off by less than twice
+    the tolerance may pass on a long path of the consensus tree.)"""
+    rng = np.random.default_rng(0)
+    edges = [_shifted(e, rng.uniform(-0.08, 0.08)) for e in _edges(30, 1)]
+    wrong = set(rng.choice(len(edges), 100, replace=False).tolist())
+    edges = [_shifted(e, rng.uniform(1.0, 3.0)) if k in wrong else e for k, e in enumerate(edges)]
+    assert set(contradicted_edges(edges, _centres(30))) == wrong
+
+
+def test_refined_edges_off_the_placement_are_dropped_only_where_loops_remain():
+    """The placement is the truth and the edge 0-1 slid 0.6 m off it. With every pair of
+    four fragments linked, 0-1 is dropped (0 and 1 keep their loops); in a triangle 0-1-2
+    with a tail 2-3, dropping it would leave 0 and 1 each on one edge, so it stays."""
+    poses = _poses(4)
+    slid = [(e["source"], e["target"], _shifted(e, 0.6)["transformation"]
+             if (e["source"], e["target"]) == (0, 1) else e["transformation"]) for e in _edges(4)]
+    found = edges_off_placement(slid, poses, _centres(4))
+    assert [k for k, _ in found] == [0] and found[0][1] > 0.5
+    triangle_and_tail = [edge for edge in slid if edge[:2] in ((0, 1), (0, 2), (1, 2), (2, 3))]
+    assert edges_off_placement(triangle_and_tail, poses, _centres(4)) == []

@@ -527,3 +527,13 @@ def test_export_weights_interpolated_with_the_base_run(synth_data, tmp_path):
         result = CliRunner().invoke(main, ["export-weights", str(tmp_path / "tuned"), str(out),
                                            "--interpolate-from", str(base_run), "--alpha", alpha])
         assert result.exit_code == 2 and message in result.output and not out.exists(), result.output
+
+
+@pytest.mark.parametrize("content,message", [("{not json", "is not valid JSON"),
+                                             ('{"model": {}}', "is not a run config")])
+def test_cli_resume_with_a_damaged_run_config_is_a_clear_error(tmp_path, content, message):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(content)
+    result = CliRunner().invoke(main, ["train", "--out", str(run), "--resume"])
+    assert result.exit_code == 2 and message in result.output, result.output

@@ -9,20 +9,23 @@ trees (the consensus form of cycle-consistency pruning: Zach, Klopschitz & Polle
 Huber & Hebert 2003):
 
 1. Hypotheses: spanning forests of the candidate edges, grown by Kruskal's rule in one
-   order of trust (edges in more closed triangles first, then larger overlap) and in
-   `HYPOTHESES` seeded random orders. Each places the fragments along its tree.
-2. An edge agrees with a placement if its motion and the placement's move the source
-   fragment's centroid and a point 1 m from it within `CYCLE_TOLERANCE` metres of each other
-   (times the square root of the tree path's length: answers before ICP are a few
-   centimetres off on each edge, and the errors add up along a path; wrong edges are off by
-   decimetres to metres).
+   order of trust (edges that close more agreeing triangles first, then larger overlap) and
+   in `HYPOTHESES` seeded random orders that favour such edges. Each places the fragments
+   along its tree.
+2. An edge agrees with a hypothesis if its motion and the hypothesis' move the source
+   fragment's centroid and a point 1 m from it within `CYCLE_TOLERANCE` metres of each other,
+   times the square root of the tree path's length (answers before ICP are a few centimetres
+   off on each edge, and along a tree the errors add up; wrong edges are off by decimetres to
+   metres).
 3. The hypothesis with the most agreeing edges (ties: the larger summed overlap) wins and is
-   refitted on its agreeing edges until that set stops changing (as LO-RANSAC does).
+   refitted on its agreeing edges until that set stops changing (as LO-RANSAC does). The
+   path tolerance stops growing at 4 edges (`MAX_PATH_GROWTH`), so that a deep tree cannot
+   let a wrong edge through.
 4. Every edge that disagrees is rejected.
-5. A rejected edge competes with the tree path it contradicts. Where that path crosses a
-   bridge of the agreeing edges (an edge no loop of agreeing edges confirms), the bridge has
-   no more support than its rival: one bad loop cannot say which of its edges is wrong, so the
-   bridge is rejected too and the fragments beyond it are not placed through it.
+5. A rejected edge competes with the path of agreeing edges it contradicts. Where that path
+   crosses a bridge of the agreeing edges (an edge no loop of agreeing edges confirms), the
+   bridge has no more support than its rival: one bad loop cannot say which of its edges is
+   wrong, so the bridge is rejected too and the fragments beyond it are not placed through it.
 
 The line-process optimisation that follows then works on edges that agree with each other;
 on RGB-D sequences the odometry chain plays this part and this module is not used.
@@ -40,6 +43,7 @@ from ..evaluation.pairs import rotation_error_degrees
 # be a few centimetres off; a wrong edge is off by decimetres.
 CYCLE_TOLERANCE = 0.25
 HYPOTHESES = 200            # seeded random spanning forests, beside the ordered one
+MAX_PATH_GROWTH = 2.0      # the path tolerance stops growing at 4 edges
 REFITS = 5                  # refits of the winning hypothesis on its agreeing edges
 SEED = 0
 
@@ -84,6 +88,15 @@ class _Forest:
             s, t = self.parent[s], self.parent[t]
         return up_s + up_t
 
+    def hops(self, s: int, t: int) -> int:
+        """The number of tree edges between s and t of one component."""
+        count = 0
+        while s != t:
+            if self.depth[s] < self.depth[t]:
+                s, t = t, s
+            s, count = self.parent[s], count + 1
+        return count
+
     def relative(self, s: int, t: int) -> np.ndarray:
         """The s -> t motion this placement implies."""
         return np.linalg.inv(self.poses[t]) @ self.poses[s]
@@ -121,13 +134,34 @@ def _kruskal(n_nodes: int, order: Sequence[tuple[int, int]]) -> list[tuple[int, 
     return [(s, t) for s, t in order if components.join(s, t)]
 
 
-def _triangle_counts(pairs: Sequence[tuple[int, int]]) -> dict[tuple[int, int], int]:
-    """For each edge, how many triangles it closes with two other edges."""
+def _triangle_support(motions: dict[tuple[int, int], np.ndarray], centres: Sequence[np.ndarray],
+                      tolerance: float) -> dict[tuple[int, int], int]:
+    """For each edge, how many triangles it closes with two other edges whose composition
+    agrees with it (within the tolerance of a two-edge path): right edges close many, a
+    wrong edge closes them only with other wrong edges that happen to agree."""
     linked: dict[int, set[int]] = {}
-    for s, t in pairs:
+    for s, t in motions:
         linked.setdefault(s, set()).add(t)
         linked.setdefault(t, set()).add(s)
-    return {(s, t): len(linked[s] & linked[t]) for s, t in pairs}
+    support = dict.fromkeys(motions, 0)
+    for i, j in motions:
+        for k in linked[i] & linked[j]:
+            if k <= j:
+                continue                       # each triangle i < j < k once
+            composed = motions[(j, k)] @ motions[(i, j)]
+            if deviation(composed, motions[(i, k)], centres[i]) <= tolerance * np.sqrt(2):
+                for pair in ((i, j), (j, k), (i, k)):
+                    support[pair] += 1
+    return support
+
+
+def _deviations(motions: np.ndarray, implied: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """`deviation` of many motion pairs at once ((m, 4, 4), (m, 4, 4), (m, 3))."""
+    moved = (np.einsum("mij,mj->mi", motions[:, :3, :3] - implied[:, :3, :3], centres)
+             + motions[:, :3, 3] - implied[:, :3, 3])
+    relative = np.einsum("mji,mjk->mik", implied[:, :3, :3], motions[:, :3, :3])
+    cosine = np.clip((np.trace(relative, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
+    return np.linalg.norm(moved, axis=1) + np.arccos(cosine)
 
 
 class _Hypotheses:
@@ -137,35 +171,49 @@ class _Hypotheses:
                  overlaps: dict[tuple[int, int], float], centres: Sequence[np.ndarray],
                  tolerance: float):
         self.n, self.motions, self.overlaps = n_nodes, motions, overlaps
+        self.pairs = sorted(motions)
+        self.stacked = np.array([motions[p] for p in self.pairs])
+        self.sources = np.array([centres[s] for s, _ in self.pairs], dtype=float)
+        self.ends = tuple(np.array([p[k] for p in self.pairs]) for k in (0, 1))
         self.centres, self.tolerance = centres, tolerance
+        self.support = _triangle_support(motions, centres, tolerance)
 
-    def errors(self, forest: _Forest) -> dict[tuple[int, int], tuple[float, float]]:
-        """Per edge: its deviation from the placement and the tolerance on its path."""
-        out = {}
-        for (s, t), motion in self.motions.items():
-            hops = max(len(forest.path(s, t)), 1)
-            out[(s, t)] = (deviation(motion, forest.relative(s, t), self.centres[s]),
-                           self.tolerance * np.sqrt(hops))
-        return out
+    def deviations(self, poses: Sequence[np.ndarray]) -> dict[tuple[int, int], float]:
+        """Per edge: its deviation from the motion that node poses `poses` imply."""
+        stacked = np.array(poses)
+        implied = np.linalg.inv(stacked)[self.ends[1]] @ stacked[self.ends[0]]
+        return dict(zip(self.pairs, _deviations(self.stacked, implied, self.sources).tolist()))
 
     def evaluate(self, order: Sequence[tuple[int, int]]) -> tuple[tuple[int, float], _Forest,
                                                                   set[tuple[int, int]]]:
         forest = _Forest(self.n, self.motions, _kruskal(self.n, order))
-        agreeing = {pair for pair, (error, limit) in self.errors(forest).items() if error <= limit}
+        errors = self.deviations(forest.poses)
+        agreeing = {pair for pair in self.pairs if errors[pair] <= self.limit(forest, pair)}
         return (len(agreeing), sum(self.overlaps[p] for p in agreeing)), forest, agreeing
 
+    def limit(self, forest: _Forest, pair: tuple[int, int]) -> float:
+        """The tolerance on an edge: grows with the square root of its tree path, up to
+        `MAX_PATH_GROWTH` times the tolerance (a deep tree must not let wrong edges by)."""
+        return self.tolerance * min(np.sqrt(max(forest.hops(*pair), 1)), MAX_PATH_GROWTH)
+
+    def trusted(self, first: set[tuple[int, int]] = frozenset()) -> list[tuple[int, int]]:
+        """The edges of `first`, then the others, each by agreeing triangles and overlap."""
+        return sorted(self.pairs, key=lambda p: (p not in first, -self.support[p],
+                                                 -self.overlaps[p], p))
+
     def best(self) -> tuple[_Forest, set[tuple[int, int]]]:
-        pairs = sorted(self.motions)
-        triangles = _triangle_counts(pairs)
-        trusted = sorted(pairs, key=lambda p: (-triangles[p], -self.overlaps[p], p))
+        """The winning hypothesis, refitted: its forest and the edges that agree with it."""
+        pairs = self.pairs
         rng = np.random.default_rng(SEED)
-        orders = [trusted] + [[pairs[k] for k in rng.permutation(len(pairs))]
-                              for _ in range(HYPOTHESES if len(pairs) >= self.n else 0)]
+        weights = np.array([1.0 + self.support[p] for p in pairs])
+        # random orders that favour supported edges (weighted sampling without replacement:
+        # sort by u ** (1 / w), Efraimidis & Spirakis 2006)
+        orders = [self.trusted()] + [[pairs[k] for k in np.argsort(-rng.random(len(pairs)) ** (1 / weights))]
+                                     for _ in range(HYPOTHESES if len(pairs) >= self.n else 0)]
         score, forest, agreeing = max((self.evaluate(order) for order in orders),
                                       key=lambda result: result[0])
         for _ in range(REFITS):
-            refit = self.evaluate(sorted(agreeing, key=lambda p: (-self.overlaps[p], p))
-                                  + [p for p in trusted if p not in agreeing])
+            refit = self.evaluate(self.trusted(agreeing))
             if refit[0] <= score:
                 break
             score, forest, agreeing = refit
@@ -198,17 +246,18 @@ def contradicted_edges(edges: Sequence[dict[str, Any]], centres: Sequence[np.nda
     overlaps = {pair: float(edges[n].get("overlap") or 0.0) for pair, n in kept.items()}
     hypotheses = _Hypotheses(len(centres), motions, overlaps, centres, tolerance)
     forest, agreeing = hypotheses.best()
-    errors = hypotheses.errors(forest)
+    errors = hypotheses.deviations(forest.poses)
     rejected: dict[int, str] = {}
     for pair in sorted(set(kept) - agreeing):
-        error, limit = errors[pair]
         rejected[kept[pair]] = (f"contradicted: off the placement that {len(agreeing)} other "
-                                f"edges agree on by {error:.2f} m (tolerance {limit:.2f} m)")
+                                f"edges agree on by {errors[pair]:.2f} m (tolerance "
+                                f"{hypotheses.limit(forest, pair):.2f} m)")
+    tree = _Forest(len(centres), motions, _kruskal(len(centres), hypotheses.trusted(agreeing)))
     tree_pairs = {(min(c, p), max(c, p)) for c in range(len(centres))
-                  for p in [forest.parent[c]] if p >= 0}
+                  for p in [tree.parent[c]] if p >= 0}
     bridges = _bridges(len(centres), agreeing, sorted(tree_pairs & agreeing))
     for rival in sorted(set(kept) - agreeing):
-        for child, parent in forest.path(*rival):
+        for child, parent in tree.path(*rival):
             bridge = (min(child, parent), max(child, parent))
             if bridge in bridges and kept[bridge] not in rejected:
                 rejected[kept[bridge]] = (
@@ -216,3 +265,30 @@ def contradicted_edges(edges: Sequence[dict[str, Any]], centres: Sequence[np.nda
                     "agreeing edges confirms it, so nothing decides which of the two is wrong")
     return rejected
 
+
+def edges_off_placement(edges: Sequence[tuple[int, int, np.ndarray]],
+                        poses: Sequence[np.ndarray], centres: Sequence[np.ndarray],
+                        tolerance: float = CYCLE_TOLERANCE) -> list[tuple[int, float]]:
+    """Edges (node s, node t, s -> t motion) that the placement `poses` (node -> world)
+    contradicts by more than `tolerance`, as (index, deviation), worst first: for an
+    optimised graph whose refined edges ICP may have slid along a plain wall or floor. An
+    edge is listed only while the other remaining edges still hold both its nodes in loops
+    (no edge at either node becomes a bridge): an edge that a node would otherwise hang on
+    alone stays, and the line process weighs it."""
+    off = sorted(((deviation(motion, np.linalg.inv(poses[t]) @ poses[s], centres[s]), k)
+                  for k, (s, t, motion) in enumerate(edges)), reverse=True)
+    remaining = {k: (s, t) for k, (s, t, _) in enumerate(edges)}
+    found = []
+    for error, k in off:
+        if error <= tolerance:
+            break
+        s, t = remaining[k]
+        rest = {pair for j, pair in remaining.items() if j != k}
+        components = _Components(len(poses))
+        for a, b in rest:
+            components.join(a, b)
+        at_ends = sorted(pair for pair in rest if s in pair or t in pair)
+        if components.find(s) == components.find(t) and not _bridges(len(poses), rest, at_ends):
+            del remaining[k]
+            found.append((k, round(error, 4)))
+    return found

@@ -9,6 +9,7 @@ from pathlib import Path
 import click
 import torch
 
+from pipelines.json_files import read_json_object
 from pipelines.synthetic import SynthConfig, generate_dataset
 
 from o3d_geotr.checkpoint import read_checkpoint
@@ -112,7 +113,10 @@ def train_command(config_spec, data, run_dir, steps, device, resume, init_weight
             if not saved_path.is_file():
                 raise ValueError(f"cannot resume: {saved_path} not found; start a new run "
                                  "without --resume")
-            saved = json.loads(saved_path.read_text())
+            saved = read_json_object(saved_path, "the run's config")
+            if not {"model", "training", "data"} <= set(saved):
+                raise ValueError(f"cannot resume: {saved_path} is not a run config (it lacks "
+                                 "model / training / data); start a new run without --resume")
             if config_spec is not None and resolve_config(config_spec)[0].replace(
                     neighbor_limits=None) != config_from_dict(saved["model"]).replace(neighbor_limits=None):
                 raise ValueError(f"--config differs from the model of the run in {run_dir}")
