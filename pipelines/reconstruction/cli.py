@@ -69,10 +69,12 @@ def reconstruct_command(input: Path | None, out: Path, config_path: Path | None,
     registration = report["stages"]["registration"]
     resumed = [name for name, stage in report["stages"].items() if stage["resumed"]]
     not_placed = registration["fragments_not_placed"]
+    contradicted = sum(edge["contradicted"] for edge in registration["edges"])
+    by_others = f" ({contradicted} of them contradicted by the others)" if contradicted else ""
     click.echo(f"{report['input_kind']} input {source}: "
                f"{registration['pairs']} pairs, {registration['odometry_edges']} odometry "
                f"edges, {registration['backend']} edges {registration['loop_closures_kept']} "
-               f"kept / {registration['loop_closures_rejected']} rejected; "
+               f"kept / {registration['loop_closures_rejected']} rejected{by_others}; "
                f"{len(not_placed)} fragment(s) not placed; "
                f"resumed: {', '.join(resumed) or 'nothing'}")
     for entry in not_placed:
