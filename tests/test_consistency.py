@@ -4,8 +4,8 @@ it, and correct or merely noisy edge sets keep everything."""
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipelines.reconstruction.consistency import (CYCLE_TOLERANCE, contradicted_edges, deviation,
-                                                  edges_off_placement)
+from pipelines.reconstruction.consistency import (CYCLE_TOLERANCE, _deviations, contradicted_edges,
+                                                  deviation, edges_off_placement)
 
 
 def _poses(n_fragments: int, seed: int = 0) -> list[np.ndarray]:
@@ -109,3 +109,14 @@ def test_refined_edges_off_the_placement_are_dropped_only_where_loops_remain():
     assert [k for k, _ in found] == [0] and found[0][1] > 0.5
     triangle_and_tail = [edge for edge in slid if edge[:2] in ((0, 1), (0, 2), (1, 2), (2, 3))]
     assert edges_off_placement(triangle_and_tail, poses, _centres(4)) == []
+
+
+def test_batched_deviations_equal_the_one_at_a_time_ones():
+    """The consensus scores hypotheses with `_deviations` (all edges at once); it must equal
+    `deviation` on random motions within 1e-9 m."""
+    rng = np.random.default_rng(3)
+    first, second = _poses(40, 1), _poses(40, 2)
+    centres = rng.normal(0, 3, (40, 3))
+    batched = _deviations(np.array(first), np.array(second), centres)
+    assert np.allclose(batched, [deviation(a, b, c) for a, b, c in zip(first, second, centres)],
+                       rtol=0, atol=1e-9)

@@ -97,11 +97,6 @@ class _Forest:
             s, count = self.parent[s], count + 1
         return count
 
-    def relative(self, s: int, t: int) -> np.ndarray:
-        """The s -> t motion this placement implies."""
-        return np.linalg.inv(self.poses[t]) @ self.poses[s]
-
-
 def deviation(a: np.ndarray, b: np.ndarray, centre: np.ndarray) -> float:
     """How far motions `a` and `b` move the point `centre` apart, plus their rotation angle
     (radians) times 1 m: metres, independent of where the fragment's frame origin lies."""
