@@ -170,7 +170,7 @@ class _Hypotheses:
         self.stacked = np.array([motions[p] for p in self.pairs])
         self.sources = np.array([centres[s] for s, _ in self.pairs], dtype=float)
         self.ends = tuple(np.array([p[k] for p in self.pairs]) for k in (0, 1))
-        self.centres, self.tolerance = centres, tolerance
+        self.tolerance = tolerance
         self.support = _triangle_support(motions, centres, tolerance)
 
     def deviations(self, poses: Sequence[np.ndarray]) -> dict[tuple[int, int], float]:

@@ -259,20 +259,24 @@ def refine(run: _Run) -> dict[str, Any]:
                                               clouds, optimized, run.config, run.cache,
                                               discovered, lambda: bar.update())
     write_pose_graph(run.out / REFINED_POSE_GRAPH, refined)
+    optimization = _optimize(run, REFINED_POSE_GRAPH, REFINED_POSE_GRAPH_OPTIMIZED)
     summary = {"edges_refined": len(refined.edges), "icp_kept_initial": diverged,
                "loop_closures_discovered": [[run.graph_nodes[s], run.graph_nodes[t]]
-                                            for s, t in discovered],
-               **_optimize(run, REFINED_POSE_GRAPH, REFINED_POSE_GRAPH_OPTIMIZED)}
+                                            for s, t in discovered]}
     if isinstance(run.source, FragmentSet):
-        summary["edges_off_placement"] = _drop_edges_off_placement(run, clouds)
-    return summary
+        summary["edges_off_placement"] = _drop_edges_off_placement(run, refined, clouds)
+        if summary["edges_off_placement"]:
+            optimization = _optimize(run, REFINED_POSE_GRAPH, REFINED_POSE_GRAPH_OPTIMIZED)
+    return {**summary, **optimization}
 
 
-def _drop_edges_off_placement(run: _Run, clouds: Sequence[o3d.geometry.PointCloud]
+def _drop_edges_off_placement(run: _Run, refined: o3d.pipelines.registration.PoseGraph,
+                              clouds: Sequence[o3d.geometry.PointCloud]
                               ) -> list[dict[str, Any]]:
     """Fragment folders: refined edges that the optimised placement contradicts and that
-    the other edges can spare (`consistency.edges_off_placement`) leave the refined graph,
-    which is optimised again. Returns them (fragment numbers, metres off)."""
+    the other edges can spare (`consistency.edges_off_placement`) leave `refined`, which is
+    written again for the caller to optimise again. Returns them (fragment numbers, metres
+    off)."""
     optimized = read_pose_graph(run.out / REFINED_POSE_GRAPH_OPTIMIZED)
     edges = [(e.source_node_id, e.target_node_id, np.asarray(e.transformation))
              for e in optimized.edges]
@@ -280,13 +284,11 @@ def _drop_edges_off_placement(run: _Run, clouds: Sequence[o3d.geometry.PointClou
                               [np.asarray(c.get_center()) for c in clouds])
     if not off:
         return []
-    refined = read_pose_graph(run.out / REFINED_POSE_GRAPH)
     dropped = {(edges[k][0], edges[k][1]) for k, _ in off}
     kept = [e for e in refined.edges if (e.source_node_id, e.target_node_id) not in dropped]
     refined.edges.clear()
     refined.edges.extend(kept)
     write_pose_graph(run.out / REFINED_POSE_GRAPH, refined)
-    _optimize(run, REFINED_POSE_GRAPH, REFINED_POSE_GRAPH_OPTIMIZED)
     return [{"source": run.graph_nodes[edges[k][0]], "target": run.graph_nodes[edges[k][1]],
              "metres_off": error} for k, error in off]
 
