@@ -12,8 +12,8 @@ else the reference's deterministic test weights (speed does not depend on the va
 
 --load: the demo pair at the default settings, as a user calls it, beside one competing
 CPU-bound process (a single-threaded numpy loop) against the one-thread time without it:
-GeoTransformer's default threads ("auto": the idle cores, OpenMP waiting passively) and, for
-comparison, torch's own setting with OpenMP's own wait policy (torch imported first). The
+GeoTransformer's default threads ("auto": the idle cores) and, for comparison, torch's own
+setting (all cores). The
 load averages are printed with each figure (other work on the machine counts too).
 """
 from __future__ import annotations
@@ -64,13 +64,10 @@ def load_registration(threads):
 
 
 def worker(method: str, pair: str, runs: int, threads: str, warmup: bool = True,
-           default_settings: bool = False, torch_first: bool = False) -> dict:
+           default_settings: bool = False) -> dict:
     """Timings in this process. threads: "auto" (the package's default), "torch" (torch's own
-    setting) or a number; torch_first imports torch before o3d_geotr, so OpenMP keeps its own
-    wait policy; default_settings: the pair as a user passes it (voxel_size and budgets left
-    at their defaults)."""
-    if torch_first:
-        import torch  # noqa: F401
+    setting) or a number; default_settings: the pair as a user passes it (voxel_size and
+    budgets left at their defaults)."""
     import open3d as o3d
     src, ref = demo_pair() if pair == "demo" else large_pair()
     info = {}
@@ -132,15 +129,14 @@ def under_load(runs: int) -> None:
     try:
         time.sleep(1.0)     # the competitor is running before the first call
         loaded = measure("geotransformer", "demo", runs, "auto", True, "--default-settings")
-        before = measure("geotransformer", "demo", runs, "torch", True, "--default-settings",
-                         "--torch-first")
+        before = measure("geotransformer", "demo", runs, "torch", True, "--default-settings")
     finally:
         busy.kill()
         busy.wait()
     print(f"demo pair, default settings, median of {runs} after 1 warm-up ({os.cpu_count()} cores):")
     print(_line("1 thread, no competing process", alone))
     print(_line("default threads, 1 competing process", loaded))
-    print(_line("torch's threads, OpenMP's own wait policy, 1 competing process", before))
+    print(_line("torch's threads, 1 competing process", before))
     print(f"  ratio default under load / 1 thread without = {loaded['median_s'] / alone['median_s']:.2f}"
           f"  (torch's own: {before['median_s'] / alone['median_s']:.2f})")
 
@@ -154,14 +150,13 @@ def main() -> None:
     parser.add_argument("--pair", choices=["demo", "large"], default="demo")
     parser.add_argument("--no-warmup", action="store_true")
     parser.add_argument("--default-settings", action="store_true", help=argparse.SUPPRESS)
-    parser.add_argument("--torch-first", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--skip-large", action="store_true", help="only the demo pair")
     parser.add_argument("--load", action="store_true",
                         help="default calls beside one competing CPU-bound process")
     args = parser.parse_args()
     if args.worker:
         print(json.dumps(worker(args.worker, args.pair, args.runs, args.threads, not args.no_warmup,
-                                args.default_settings, args.torch_first)))
+                                args.default_settings)))
         return
     if args.load:
         under_load(args.runs)

@@ -13,8 +13,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, NamedTuple
 
-from .threads import AUTO, call_threads, check_threads, thread_limit  # first: before torch loads
-
 import numpy as np
 import open3d as o3d
 import torch
@@ -30,6 +28,7 @@ from .ops.pyramid import calibrate_neighbor_limits
 from .registration.orientations import apply_motion, motions_about_centroid, pooled_inlier_counts
 from .registration.procrustes import weighted_procrustes
 from .registration.ransac import ransac_correspondences
+from .threads import AUTO, call_threads, check_threads, thread_limit
 
 reg = o3d.pipelines.registration
 

@@ -2,16 +2,15 @@
 
 torch's CPU kernels run on an OpenMP team. When another process holds a core, a team as wide
 as the machine waits at every barrier for a member the scheduler has put aside, and a call
-then takes many times its one-thread time (`bench/pair_speed.py --load` measures it). Two
-measures keep a call near its one-thread time:
+then takes many times its one-thread time (`bench/pair_speed.py --load` measures it). So each
+call uses as many threads as there are cores no other process is running on (`idle_cores`),
+never more than torch is set to (`torch.set_num_threads` stays the cap), for torch and for
+Open3D's TBB alike (`thread_limit`). This process's own threads (an OpenMP team still
+spinning after the last call) do not count as load.
 
-- OpenMP threads sleep instead of spinning while they wait (OMP_WAIT_POLICY=PASSIVE), so a
-  waiting thread frees its core for the one it waits on. OpenMP reads this when torch loads,
-  so importing o3d_geotr sets it first (unless the environment already sets it; then, or when
-  torch was imported before o3d_geotr, OpenMP keeps its own policy).
-- Each call uses as many threads as there are cores no other process is running on
-  (`idle_cores`), never more than torch is set to (`torch.set_num_threads` stays the cap),
-  for torch and for Open3D's TBB alike (`thread_limit`).
+OpenMP keeps its own wait policy (spin, then sleep): sleeping at once (OMP_WAIT_POLICY=PASSIVE)
+would protect a call against load that starts while it runs, but costs every call on an idle
+machine about 1.7x, one wake-up per parallel region.
 
 Results do not depend on the thread count (a test compares 1 and 2 threads bit for bit).
 """
@@ -22,15 +21,15 @@ import numbers
 import os
 import statistics
 import time
+from pathlib import Path
 from typing import Iterator
 
-os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
-
-import open3d as o3d  # noqa: E402
-import torch  # noqa: E402  (after the wait policy: OpenMP reads it when torch loads)
+import open3d as o3d
+import torch
 
 AUTO = "auto"
 LOADAVG = "/proc/loadavg"
+OWN_TASKS = Path("/proc/self/task")
 # Samples of the running-task count per decision, and the pause between them: a median over
 # ~10 ms is steady against one task waking for a moment.
 LOAD_SAMPLES = 5
@@ -54,9 +53,21 @@ def _running_tasks() -> int | None:
         return None
 
 
+def _own_running_threads() -> int:
+    """Threads of this process running or ready to run now, the caller included (at least 1)."""
+    running = 0
+    for stat in OWN_TASKS.glob("*/stat"):
+        try:
+            running += stat.read_text().rsplit(")", 1)[1].split()[0] == "R"
+        except (OSError, IndexError):   # a thread that ended while we looked
+            continue
+    return max(1, running)
+
+
 def busy_cores() -> int:
-    """Cores other tasks keep busy now: the median of a few samples of the running-task count,
-    less the caller; the 1-minute load average where /proc/loadavg is missing."""
+    """Cores other processes keep busy now: the median of a few samples of the running-task
+    count, less this process's running threads; the 1-minute load average where
+    /proc/loadavg is missing."""
     samples = []
     for i in range(LOAD_SAMPLES):
         if i:
@@ -64,7 +75,7 @@ def busy_cores() -> int:
         count = _running_tasks()
         if count is None:
             return round(os.getloadavg()[0]) if hasattr(os, "getloadavg") else 0
-        samples.append(count - 1)
+        samples.append(count - _own_running_threads())
     return max(0, round(statistics.median(samples)))
 
 

@@ -10,7 +10,9 @@ from o3d_geotr.matching.optimal_transport import LearnableLogOptimalTransport, l
 from o3d_geotr.nn import attention, embedding, kpconv
 from o3d_geotr.nn.embedding import GeometricStructureEmbedding, pairwise_sq_distances
 from o3d_geotr.nn.transformer import GeometricTransformer
-from o3d_geotr.registration.lgr import direct_inlier_counts, inlier_counts, local_hypotheses
+from o3d_geotr.registration.lgr import (LGRConfig, correspondence_matrix, direct_inlier_counts,
+                                        inlier_counts, local_hypotheses,
+                                        padded_correspondence_matrix)
 from o3d_geotr.registration.procrustes import weighted_procrustes
 from scipy.spatial.transform import Rotation
 
@@ -386,3 +388,34 @@ def test_grouped_inlier_counts_equal_one_batched_pass(monkeypatch):
                                   dim=2) < 0.08).sum(dim=1)
     monkeypatch.setattr(lgr, "LGR_GROUP_ELEMENTS", 3 * 500 * 5)      # groups of 5 hypotheses
     assert torch.equal(lgr.inlier_counts(ref, src, transforms, 0.08), expected)
+
+
+def test_masked_exp_equals_exp_of_log_assignments():
+    """The exp that skips masked entries gives exp's values bit for bit on a transport output
+    with padded rows and columns (masked entries hold about -1e12: exp is exactly 0)."""
+    torch.manual_seed(3)
+    scores = torch.randn(40, 12, 9) * 4
+    row_masks, col_masks = torch.rand(40, 12) > 0.4, torch.rand(40, 9) > 0.4
+    row_masks[:, 0], col_masks[:, 0] = True, True
+    out = LearnableLogOptimalTransport(50)(scores, row_masks, col_masks)[:, :-1, :-1]
+    assert bool((out < -optimal_transport.INF / 2).any())
+    fast = optimal_transport.masked_exp(out, out > -optimal_transport.INF / 2, 0.0)
+    assert torch.equal(fast, torch.exp(out))
+
+
+@pytest.mark.parametrize("k, mutual", [(3, True), (5, True), (8, False)])
+def test_compacted_correspondence_matrix_equals_padded(k, mutual):
+    """The top-k matches found on the patches compacted to their valid entries are those of the
+    padded patches, for patches with fewer valid entries than k too."""
+    gen = torch.Generator().manual_seed(k)
+    scores = torch.randn(40, 24, 20, generator=gen) * 3.0
+    rows, cols = torch.rand(40, 24, generator=gen) > 0.8, torch.rand(40, 20, generator=gen) > 0.8
+    rows[:, 0] = cols[:, 0] = True
+    assert int(rows.sum(1).min()) < k
+    with torch.no_grad():
+        out = LearnableLogOptimalTransport(30)(scores, rows, cols)[:, :-1, :-1]
+    score_mat = optimal_transport.masked_exp(out, out > -optimal_transport.INF / 2, 0.0)
+    cfg = LGRConfig(k=k, mutual=mutual, confidence_threshold=0.02)
+    padded = padded_correspondence_matrix(score_mat, rows.unsqueeze(2) & cols.unsqueeze(1), cfg)
+    assert padded.any()
+    assert torch.equal(correspondence_matrix(score_mat, rows, cols, cfg), padded)

@@ -24,6 +24,13 @@ INF = 1e12
 SINKHORN_GROUP_BYTES = 2 ** 20
 
 
+def masked_exp(values: torch.Tensor, valid: torch.Tensor, fill: float) -> torch.Tensor:
+    """exp(values) where `valid`, `fill` elsewhere, without evaluating exp on the masked
+    entries: their -1e12 takes exp's slow path on CPU (about 9x the time per entry), and most
+    entries of padded patches are masked."""
+    return torch.where(valid, torch.exp(torch.where(valid, values, torch.zeros_like(values))), fill)
+
+
 def log_sinkhorn(scores: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.Tensor,
                  num_iterations: int) -> torch.Tensor:
     u, v = torch.zeros_like(log_mu), torch.zeros_like(log_nu)
@@ -96,7 +103,7 @@ def scaling_sinkhorn(scores: torch.Tensor, log_mu: torch.Tensor, log_nu: torch.T
     shift = torch.where(valid, z, torch.full_like(z, -torch.inf)).amax(dim=(1, 2), keepdim=True).detach()
     # Masked entries (whole padding rows / columns) hold 1, not 0: their a or b is exactly 0,
     # so they add nothing, and no 0 / 0 needs guarding inside the loop.
-    kernel = torch.where(valid, torch.exp(z - shift), torch.ones_like(z))
+    kernel = masked_exp(z - shift, valid, 1.0)
     mu, nu = torch.exp(log_mu.double()), torch.exp(log_nu.double())
     rows, cols = mu > 0, nu > 0
     # Patches go in groups whose kernels stay in the CPU cache for all iterations (256 demo

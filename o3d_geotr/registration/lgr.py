@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import torch
 
+from ..matching.optimal_transport import INF, masked_exp, valid_first
 from .procrustes import apply_transform, weighted_procrustes
 
 # Residual entries verified at once: about 1 MB of float32 residual vectors (H x C x 3),
@@ -29,14 +30,34 @@ class LGRConfig:
 
 def correspondence_matrix(score_mat: torch.Tensor, ref_masks: torch.Tensor, src_masks: torch.Tensor,
                           cfg: LGRConfig) -> torch.Tensor:
-    """(B, R, C) boolean matrix of (mutual) top-k point matches above the confidence threshold."""
+    """(B, R, C) boolean matrix of (mutual) top-k point matches above the confidence threshold.
+
+    The top-k runs on each patch pair compacted to its valid rows and columns (a few of the
+    padded 64, `valid_first`) and is scattered back. Entries of masked rows and columns must
+    score 0, as the exp of the transport's log-assignments leaves them: below any threshold,
+    so the matrix is the one of the padded patches (a test)."""
+    batch, num_rows, num_cols = score_mat.shape
+    rows, cols = valid_first(ref_masks), valid_first(src_masks)
+    small = torch.gather(torch.gather(score_mat, 1, rows.unsqueeze(2).expand(-1, -1, num_cols)),
+                         2, cols.unsqueeze(1).expand(-1, rows.shape[1], -1))
+    valid = torch.gather(ref_masks, 1, rows).unsqueeze(2) & torch.gather(src_masks, 1, cols).unsqueeze(1)
+    corr = padded_correspondence_matrix(small, valid, cfg)
+    flat = (rows.unsqueeze(2) * num_cols + cols.unsqueeze(1)).reshape(batch, -1)
+    out = torch.zeros(batch, num_rows * num_cols, dtype=torch.bool, device=score_mat.device)
+    return out.scatter(1, flat, corr.reshape(batch, -1)).view(batch, num_rows, num_cols)
+
+
+def padded_correspondence_matrix(score_mat: torch.Tensor, valid: torch.Tensor, cfg: LGRConfig
+                                 ) -> torch.Tensor:
+    """`correspondence_matrix` on the patches as given; `valid` (B, R, C) marks the entries
+    of valid point pairs."""
     batch, rows, cols = score_mat.shape
     ref_scores, ref_idx = score_mat.topk(k=min(cfg.k, cols), dim=2)
     ref_mat = torch.zeros_like(score_mat).scatter_(2, ref_idx, ref_scores) > cfg.confidence_threshold
     src_scores, src_idx = score_mat.topk(k=min(cfg.k, rows), dim=1)
     src_mat = torch.zeros_like(score_mat).scatter_(1, src_idx, src_scores) > cfg.confidence_threshold
     corr = (ref_mat & src_mat) if cfg.mutual else (ref_mat | src_mat)
-    return corr & (ref_masks.unsqueeze(2) & src_masks.unsqueeze(1))
+    return corr & valid
 
 
 def inliers(ref_points, src_points, transform, radius: float) -> torch.Tensor:
@@ -48,6 +69,11 @@ def inlier_scores(ref_points, src_points, scores, transform, radius: float) -> t
     return scores * inliers(ref_points, src_points, transform, radius).to(scores.dtype)
 
 
+# Unit roundoff of float32, and the slack of the error bound of a float32 dot product.
+FLOAT32_EPS = 2.0 ** -24
+DOT_BOUND_SLACK = 2.0
+
+
 def inlier_counts(ref_points: torch.Tensor, src_points: torch.Tensor, transforms: torch.Tensor,
                   radius: float) -> torch.Tensor:
     """(H,) number of correspondences within `radius` under each of the (H, 4, 4) transforms.
@@ -57,27 +83,45 @@ def inlier_counts(ref_points: torch.Tensor, src_points: torch.Tensor, transforms
     the centroids c_q, c_p, with q' = q - c_q, p' = p - c_p and t' = t + R c_p - c_q,
     |q - R p - t|^2 = |q'|^2 + p'^T R^T R p' + |t'|^2 - 2 q'^T R p' - 2 q'^T t' + 2 (R^T t')^T p'
     (R^T R kept: float32 rotations are orthonormal only to ~1e-7), linear in per-correspondence
-    features (q' p'^T, p' p'^T, q', p', |q'|^2). In float64, so
-    the expansion's cancellation stays far below float32 rounding of the direct residual
-    (`direct_inlier_counts`; a test: equal counts on random inputs). Hypotheses go in groups
-    whose (group, C) residuals stay in the CPU cache.
+    features (q' p'^T, p' p'^T, q', p', |q'|^2, 1). The features and weights are formed in
+    float64; the product runs in float32 (~3.5x faster), and every residual that float32
+    rounding could put on the wrong side of radius^2 (the dot-product error bound,
+    n u sum |w_i| max |f_i|, doubled) is decided again in float64, so the counts are those of
+    the float64 expansion, whose cancellation stays far below float32 rounding of the direct
+    residual (`direct_inlier_counts`; a test: equal counts on random inputs). Hypotheses go in
+    groups whose (group, C) residuals stay in the CPU cache.
     """
     q, p = ref_points.double(), src_points.double()
     centre_q, centre_p = q.mean(0), p.mean(0)
     q, p = q - centre_q, p - centre_p
     features = torch.cat([(q.unsqueeze(2) * p.unsqueeze(1)).reshape(-1, 9),
                           (p.unsqueeze(2) * p.unsqueeze(1)).reshape(-1, 9), q, p,
-                          q.square().sum(1, keepdim=True)], dim=1)
+                          q.square().sum(1, keepdim=True), torch.ones_like(q[:, :1])], dim=1)
     rotations = transforms[:, :3, :3].double()
     shifted = transforms[:, :3, 3].double() + rotations @ centre_p - centre_q
     weights = torch.cat([-2.0 * rotations.reshape(-1, 9),
                          (rotations.transpose(1, 2) @ rotations).reshape(-1, 9), -2.0 * shifted,
                          2.0 * (rotations.transpose(1, 2) @ shifted.unsqueeze(2)).squeeze(2),
-                         torch.ones(len(transforms), 1, dtype=torch.float64, device=q.device)], dim=1)
-    offsets = shifted.square().sum(1, keepdim=True)
+                         torch.ones(len(transforms), 1, dtype=torch.float64, device=q.device),
+                         shifted.square().sum(1, keepdim=True)], dim=1)
+    features_32, weights_32 = features.float(), weights.float()
+    # Error of the float32 product against the float64 one: the rounding of both factors and
+    # of the n-term sum, at most (n + 2) u sum_i |w_i f_i| <= (n + 2) u |w|_1 max_c |f_c|_inf.
+    gamma = DOT_BOUND_SLACK * (features.shape[1] + 2) * FLOAT32_EPS
+    bands = gamma * weights.abs().sum(1) * float(features.abs().max()) + FLOAT32_EPS * radius ** 2
+    limit = radius ** 2
     group = max(1, LGR_GROUP_ELEMENTS // max(1, len(src_points)))
-    return torch.cat([((weights[start:start + group] @ features.T + offsets[start:start + group])
-                       < radius ** 2).sum(dim=1) for start in range(0, len(transforms), group)])
+    counts = []
+    for start in range(0, len(transforms), group):
+        margins = (weights_32[start:start + group] @ features_32.T).sub_(limit)
+        band = bands[start:start + group].float().unsqueeze(1)
+        count = (margins < -band).sum(dim=1)
+        rows, cols = torch.nonzero(margins.abs_() <= band, as_tuple=True)
+        if len(rows):
+            exact = (weights[start + rows] * features[cols]).sum(1) < limit
+            count = count.index_add(0, rows, exact.to(count.dtype))
+        counts.append(count)
+    return torch.cat(counts)
 
 
 def direct_inlier_counts(ref_points: torch.Tensor, src_points: torch.Tensor,
@@ -119,7 +163,8 @@ def local_to_global_registration(ref_knn_points: torch.Tensor, src_knn_points: t
                                  cfg: LGRConfig):
     """Patch points (B, K, 3), masks (B, K), log-assignment (B, K, K) (dustbin removed unless
     cfg.use_dustbin) -> (ref_corr_points, src_corr_points, corr_scores, transform 4x4)."""
-    score_mat = torch.exp(matching_scores)
+    # Masked entries hold -1e12 (exp: exactly 0).
+    score_mat = masked_exp(matching_scores, matching_scores > -INF / 2, 0.0)
     corr_mat = correspondence_matrix(score_mat, ref_knn_masks, src_knn_masks, cfg)
     if cfg.use_global_score:
         score_mat = score_mat * node_scores.view(-1, 1, 1)
