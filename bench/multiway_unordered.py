@@ -47,6 +47,8 @@ from unittest import mock
 
 import numpy as np
 import open3d as o3d
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -378,18 +380,16 @@ def is_right(transformation: np.ndarray, truth: TruthSet, s: int, t: int) -> boo
 def right_edges_connect(candidates: Sequence[dict], truth: TruthSet, s: int, t: int) -> bool:
     """Whether the right back-end answers that passed the weak-edge rule, other than s-t's
     own, link s and t: then they contradict any wrong s-t edge."""
-    linked = {s}
     right = [(e["source"], e["target"]) for e in candidates
              if (e["source"], e["target"]) != (s, t)
              and is_right(np.asarray(e["transformation"]), truth, e["source"], e["target"])]
-    grown = True
-    while grown:
-        grown = False
-        for a, b in right:
-            if (a in linked) != (b in linked):
-                linked |= {a, b}
-                grown = True
-    return t in linked
+    if not right:
+        return False
+    rows, cols = zip(*right)
+    size = max(len(truth.poses), s + 1, t + 1)
+    _, labels = connected_components(coo_matrix((np.ones(len(right)), (rows, cols)), (size, size)),
+                                     directed=False)
+    return bool(labels[s] == labels[t])
 
 
 def evaluate_run(out: Path, report: dict, truth: TruthSet) -> dict[str, Any]:

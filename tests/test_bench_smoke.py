@@ -172,3 +172,24 @@ def test_multiway_unordered_places_the_real_set_with_the_truth(tmp_path):
             "seconds", "registration_seconds"} <= set(entry["rows"]["fpfh-ransac"])
     assert entry["about"]["chain"] and len(entry["about"]["chain_disagreement"]) == 9
     assert max(d["metres"] for d in entry["about"]["chain_disagreement"].values()) < 1e-6
+
+
+def test_coarse_matching_prints_backbone_transformer_and_chance_per_set(one_real_pair, tmp_path):
+    """The real pair also as a training set in the 3DMatch fragment layout (gt.log maps
+    fragment 1, the source, into fragment 0)."""
+    from pipelines.io_formats import FragmentPairs, write_gt_log
+    pair = next(one_real_pair.iterdir())
+    scene = tmp_path / "scene"
+    scene.mkdir()
+    for index, name in enumerate(("target", "source")):
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.load(pair / f"{name}.npy")))
+        o3d.io.write_point_cloud(str(scene / f"cloud_bin_{index}.ply"), cloud)
+    write_gt_log(scene / "gt.log", FragmentPairs(2, {(0, 1): np.loadtxt(pair / "gt.txt")}))
+    out = run_bench("coarse_matching.py", "--real", one_real_pair, "--set", f"train={tmp_path}",
+                    "--pairs", 1, "--markdown")
+    rows = table_rows(out, "| set | features | pairs | PIR@32 | PIR@256 |")
+    assert [row[:3] for row in rows] == [[name, feature, "1"] for name in ("real validation", "train")
+                                         for feature in ("backbone", "transformer", "chance")]
+    for row in rows:
+        assert all(0.0 <= value <= 1.0 for value in numbers(row[3:]))
+    assert [row[3:] for row in rows[:3]] == [row[3:] for row in rows[3:]]   # the same pair

@@ -171,19 +171,17 @@ def test_fragment_optimisation_weighs_stored_hessians_in_open3d_convention():
     np.testing.assert_array_equal(np.asarray(graph.nodes[1].pose), measured[0])  # unchanged
 
 
-def test_geometric_verdict_tells_a_sliding_plane_from_a_pinned_corner():
+def test_pair_verdict_tells_a_sliding_plane_from_a_pinned_corner():
     """One plane constrains only 3 of 6 motion directions (weakest: 0); three walls of a
     corner pin all 6. Both align perfectly (no residual)."""
-    from pipelines.reconstruction.registration import (geometric_verdict, verification_clouds,
-                                                       verify_pair)
+    from pipelines.reconstruction.registration import pair_verdict, verification_clouds
     plane = np.c_[np.random.default_rng(0).uniform(0, 2, (4000, 2)), np.zeros(4000)]
     corner = np.concatenate([plane, plane[:, [0, 2, 1]], plane[:, [2, 0, 1]]])
     weakest = {}
     for name, points in (("plane", plane), ("corner", corner)):
         cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
         source, target = verification_clouds([cloud, cloud], 0.05)
-        information, overlap = verify_pair(source, target, np.identity(4), 0.05)
-        verdict = geometric_verdict(source, target, np.identity(4), information, 0.05)
+        _, overlap, verdict = pair_verdict(source, target, np.identity(4), 0.05)
         assert overlap == 1.0 and verdict["inlier_rmse"] == 0.0
         weakest[name] = verdict["weakest_direction"]
     assert weakest["plane"] < 1e-6 < 0.01 < weakest["corner"]

@@ -51,20 +51,29 @@ def pose_graph_information(hessian: np.ndarray, transformation: np.ndarray) -> n
     return ad.T @ np.asarray(hessian) @ ad
 
 
+def point_to_plane_terms(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
+                         transformation: np.ndarray, max_distance: float
+                         ) -> tuple[np.ndarray, np.ndarray]:
+    """The point-to-plane Jacobians J = [q x n, n] (M, 6) of the source points, moved by
+    `transformation`, that have a target point (with normal) within `max_distance`, and
+    those points' distances (M,) to it."""
+    moved = np.asarray(source.points) @ transformation[:3, :3].T + transformation[:3, 3]
+    target_points = np.asarray(target.points)
+    if len(moved) == 0 or len(target_points) == 0:
+        return np.zeros((0, 6)), np.zeros(0)
+    distance, index = cKDTree(target_points).query(moved, distance_upper_bound=max_distance)
+    matched = np.isfinite(distance)
+    normals = np.asarray(target.normals)[index[matched]]
+    return np.hstack([np.cross(target_points[index[matched]], normals), normals]), distance[matched]
+
+
 def point_to_plane_hessian(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
                            transformation: np.ndarray, max_distance: float
                            ) -> tuple[np.ndarray, int]:
     """Sum of J^T J (6x6) over the source points, moved by `transformation`, that have a
     target point (with normal) within `max_distance`; and how many such points there are."""
-    moved = np.asarray(source.points) @ transformation[:3, :3].T + transformation[:3, 3]
-    target_points = np.asarray(target.points)
-    if len(moved) == 0 or len(target_points) == 0:
-        return np.zeros((6, 6)), 0
-    distance, index = cKDTree(target_points).query(moved, distance_upper_bound=max_distance)
-    matched = np.isfinite(distance)
-    normals = np.asarray(target.normals)[index[matched]]
-    jacobian = np.hstack([np.cross(target_points[index[matched]], normals), normals])
-    return jacobian.T @ jacobian, int(matched.sum())
+    jacobian, _ = point_to_plane_terms(source, target, transformation, max_distance)
+    return jacobian.T @ jacobian, len(jacobian)
 
 
 def edge_information(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,

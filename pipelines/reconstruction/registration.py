@@ -27,7 +27,7 @@ from .backends import backend_settings, register_global
 from .config import ReconstructionConfig
 from .consistency import contradicted_edges
 from .icp import ICP_RULES, multiscale_icp
-from .information import edge_information
+from .information import point_to_plane_terms
 from .numerics import quantize_information, quantize_transform
 from .pair_cache import PairCache
 
@@ -45,23 +45,23 @@ def verify_pair(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud
                 transformation: np.ndarray, voxel: float) -> tuple[np.ndarray, float]:
     """Information and overlap ratio of verification clouds `source` -> `target` aligned by
     `transformation` (correspondences within 1.4 voxels)."""
-    information, matched = edge_information(source, target, transformation, 1.4 * voxel)
+    information, overlap, _ = pair_verdict(source, target, transformation, voxel)
+    return information, overlap
+
+
+def pair_verdict(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
+                 transformation: np.ndarray, voxel: float) -> tuple[np.ndarray, float, dict]:
+    """`verify_pair`'s information and overlap, and what else the geometry says of the
+    aligned pair, from the same correspondences: their RMS residual (metres) and how well the
+    weakest motion direction is pinned (the smallest eigenvalue of the point-to-plane
+    information per correspondence: near 0 for two parallel planes that may slide)."""
+    jacobian, distances = point_to_plane_terms(source, target, transformation, 1.4 * voxel)
+    hessian, matched = jacobian.T @ jacobian, len(jacobian)
     smaller = min(len(source.points), len(target.points))
-    return quantize_information(information), matched / max(smaller, 1)
-
-
-def geometric_verdict(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
-                      transformation: np.ndarray, information: np.ndarray,
-                      voxel: float) -> dict[str, float]:
-    """What the geometry says of an aligned pair, beside its overlap: the RMS residual of its
-    correspondences (metres, within 1.4 voxels) and how well its weakest motion direction is
-    pinned (the smallest eigenvalue of the point-to-plane information per correspondence: near
-    0 for two parallel planes that may slide)."""
-    evaluation = reg.evaluate_registration(source, target, 1.4 * voxel, transformation)
-    matched = max(len(evaluation.correspondence_set), 1)
-    weakest = float(np.linalg.eigvalsh(np.asarray(information) - np.identity(6))[0]) / matched
-    return {"inlier_rmse": round(float(evaluation.inlier_rmse), 6),
-            "weakest_direction": round(max(weakest, 0.0), 6)}
+    weakest = float(np.linalg.eigvalsh(hessian)[0]) / max(matched, 1)
+    rmse = float(np.sqrt(np.mean(distances ** 2))) if matched else 0.0
+    return (quantize_information(hessian + np.identity(6)), matched / max(smaller, 1),
+            {"inlier_rmse": round(rmse, 6), "weakest_direction": round(max(weakest, 0.0), 6)})
 
 
 def register_odometry_pair(paths: Sequence[Path], clouds: Sequence[o3d.geometry.PointCloud],
@@ -98,12 +98,12 @@ def register_loop_closure_pair(paths: Sequence[Path],
         record = cache.put(key, quantize_transform(result.transformation),
                            fitness=float(result.fitness),
                            seconds=round(time.perf_counter() - start, 3))
-    information, overlap = verify_pair(verification[s], verification[t],
-                                       record["transformation"], config.registration.voxel_size)
+    information, overlap, verdict = pair_verdict(verification[s], verification[t],
+                                                 record["transformation"],
+                                                 config.registration.voxel_size)
     record = {"transformation": record["transformation"], "fitness": record["fitness"],
               "information": information, "overlap": overlap, "seconds": record.get("seconds"),
-              **geometric_verdict(verification[s], verification[t], record["transformation"],
-                                  information, config.registration.voxel_size)}
+              **verdict}
     if np.allclose(record["transformation"], np.identity(4)):
         kept, reason = False, "back-end returned the identity (no registration found)"
     elif record["overlap"] < config.registration.min_overlap_ratio:
