@@ -102,3 +102,29 @@ def test_multiscale_icp_converges_or_stays_at_the_start_when_lost():
     transformation, _, _ = multiscale_icp(corner, corner, scales, [50, 30, 14], far,
                                           "point_to_plane")
     np.testing.assert_allclose(transformation, far)
+
+
+def test_edges_refine_from_their_own_motion_when_asked(tmp_path):
+    """Two views of a plain floor with a right edge (identity) and a placement 36 cm off along
+    it: ICP from the placement slides nowhere and ends off the truth; from the edge's own
+    motion it stays on it."""
+    rng = np.random.default_rng(2)
+    floors = [np.c_[rng.uniform(0, 3, (6000, 2)), np.zeros(6000)] for _ in range(2)]
+    clouds = [o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)) for points in floors]
+    paths = []
+    for i, cloud in enumerate(clouds):
+        paths.append(tmp_path / f"fragment_{i:03d}.ply")
+        o3d.io.write_point_cloud(str(paths[-1]), cloud)
+    off = np.identity(4)
+    off[:3, 3] = [0.3, 0.2, 0.0]
+    optimized = reg.PoseGraph()
+    for pose in (np.identity(4), off):
+        optimized.nodes.append(reg.PoseGraphNode(pose))
+    optimized.edges.append(reg.PoseGraphEdge(0, 1, np.identity(4), np.identity(6), uncertain=True))
+    config = load_config(None, {"voxel_size": 0.05, "icp_method": "point_to_plane"})
+    cache = PairCache(tmp_path / "cache")
+    from_poses, _ = refine_pose_graph(paths, clouds, optimized, config, cache)
+    from_edges, _ = refine_pose_graph(paths, clouds, optimized, config, cache, from_edges=True)
+    np.testing.assert_allclose(np.asarray(from_edges.edges[0].transformation), np.identity(4),
+                               atol=2e-3)
+    assert np.linalg.norm(np.asarray(from_poses.edges[0].transformation)[:3, 3]) > 0.05

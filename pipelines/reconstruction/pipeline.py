@@ -60,7 +60,7 @@ PAIR_CACHE = "cache/pairs"
 PIPELINE_VERSION = "2"
 # Per stage, bumped when that stage's results change for the same settings, so that runs made
 # before resume from the stage before it.
-STAGE_VERSIONS = {"fragments": 6, "registration": 8, "frames": 6}
+STAGE_VERSIONS = {"fragments": 6, "registration": 8, "refinement": 2, "frames": 6}
 
 class _Run:
     """State shared by the stages of one `reconstruct` call."""
@@ -257,7 +257,8 @@ def refine(run: _Run) -> dict[str, Any]:
     with run.bar("refinement", len(optimized.edges) + len(discovered)) as bar:
         refined, diverged = refine_pose_graph([run.fragment_paths[i] for i in run.graph_nodes],
                                               clouds, optimized, run.config, run.cache,
-                                              discovered, lambda: bar.update())
+                                              discovered, lambda: bar.update(),
+                                              from_edges=isinstance(run.source, FragmentSet))
     write_pose_graph(run.out / REFINED_POSE_GRAPH, refined)
     optimization = _optimize(run, REFINED_POSE_GRAPH, REFINED_POSE_GRAPH_OPTIMIZED)
     summary = {"edges_refined": len(refined.edges), "icp_kept_initial": diverged,

@@ -1,4 +1,5 @@
-"""Stage "refinement": refinement of every kept edge by multi-scale ICP from the optimised poses.
+"""Stage "refinement": refinement of every kept edge by multi-scale ICP from the optimised poses
+(RGB-D sequences) or from its own motion (fragment folders: `refine_pose_graph`).
 
 Scales voxel_size, /2, /4 with 50, 30, 14 iterations (Open3D's reconstruction system);
 coloured ICP where both fragments have colour. With `discover_loop_closures`, pairs without
@@ -50,24 +51,33 @@ def discover_loop_closures(clouds: Sequence[o3d.geometry.PointCloud], optimized:
 def refine_pose_graph(paths: Sequence[Path], clouds: Sequence[o3d.geometry.PointCloud],
                       optimized: reg.PoseGraph, config: ReconstructionConfig, cache: PairCache,
                       discovered: Sequence[tuple[int, int]] = (),
-                      on_edge: Callable[[], None] = lambda: None) -> tuple[reg.PoseGraph, int]:
+                      on_edge: Callable[[], None] = lambda: None,
+                      from_edges: bool = False) -> tuple[reg.PoseGraph, int]:
     """Re-register each edge of `optimized`, and each `discovered` pair (added as uncertain
-    edges, see `discover_loop_closures`), by ICP from the optimised poses.
+    edges, see `discover_loop_closures`), by ICP from the optimised poses, or with
+    `from_edges` each edge from its own motion (discovered pairs still from the poses).
 
-    Returns the refined graph and the number of edges where ICP diverged and the optimised
-    relative pose was kept (see `multiscale_icp`).
+    From the poses is Open3D's reconstruction system: along an odometry chain the placement is
+    better than any one loop closure. A fragment folder has no chain; its placement is a
+    compromise of edges that agree only within the consensus tolerance, and ICP started there
+    inherits that error and can slide along a plain wall, so its edges refine their own
+    verified answers.
+
+    Returns the refined graph and the number of edges where ICP diverged and its initial
+    motion was kept (see `multiscale_icp`).
     """
     voxel = config.registration.voxel_size
     scales = [voxel, voxel / 2, voxel / 4]
     settings = {"voxel_sizes": scales, "iterations": REFINE_ITERATIONS,
                 "icp_method": config.refinement.icp_method, **ICP_RULES}
-    edges = [(e.source_node_id, e.target_node_id, e.uncertain) for e in optimized.edges]
-    edges += [(s, t, True) for s, t in discovered]
+    edges = [(e.source_node_id, e.target_node_id, e.uncertain,
+              np.asarray(e.transformation) if from_edges else None) for e in optimized.edges]
+    edges += [(s, t, True, None) for s, t in discovered]
     refined, diverged = reg.PoseGraph(), 0
     for node in optimized.nodes:
         refined.nodes.append(reg.PoseGraphNode(np.asarray(node.pose)))
-    for s, t, uncertain in edges:
-        init = relative_pose(optimized, s, t)
+    for s, t, uncertain, motion in edges:
+        init = relative_pose(optimized, s, t) if motion is None else motion
         key = cache.key("refine-icp", paths[s], paths[t], settings, init)
         record = cache.get(key)
         if record is None:
