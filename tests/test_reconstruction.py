@@ -244,7 +244,7 @@ def test_resume_after_kill_gives_same_trajectory(run, tmp_path, kill_when):
 def test_fragment_folder_input_skips_stage_one(run, tmp_path):
     """Fragments 0, 2, 3 are the RGB-D run's; fragment 1 is a sphere, which matches nothing
     in a room, so it is not placed (named, with the reason) and left out of the trajectory
-    (entries 0, 2, 3)."""
+    (entries 0, 2, 3). With render_preview off no picture is rendered."""
     out, _ = run
     folder = tmp_path / "fragments"
     folder.mkdir()
@@ -253,8 +253,10 @@ def test_fragment_folder_input_skips_stage_one(run, tmp_path):
     sphere = o3d.geometry.TriangleMesh.create_sphere(radius=1.5, resolution=100)
     o3d.io.write_point_cloud(str(folder / "cloud_bin_1.ply"),
                              o3d.geometry.PointCloud(sphere.vertices))
-    report = reconstruct(folder, tmp_path / "out", CONFIG)
+    report = reconstruct(folder, tmp_path / "out", {**CONFIG, "render_preview": False})
     assert report["input_kind"] == "fragments" and "fragments" not in report["stages"]
+    assert "preview" not in report["stages"] and report["outputs"]["preview"] is None
+    assert not (tmp_path / "out" / "scene" / "preview.png").exists()
     assert report["depth_max_auto"] is None      # no depth is read
     registration = report["stages"]["registration"]
     assert registration["fragments_in_graph"] == [0, 2, 3]

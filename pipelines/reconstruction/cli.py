@@ -43,11 +43,14 @@ def metres_or_auto(value: str) -> float | str:
               help="Metres, or auto [depth_max; default auto: where 80 % of the depth lies, "
                    "3-4 m].")
 @click.option("--seed", type=int, help="[seed]")
+@click.option("--no-preview", is_flag=True,
+              help="Do not render scene/preview.png [render_preview: false].")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def reconstruct_command(input: Path | None, out: Path, config_path: Path | None,
                         backend: str | None, weights: str | None, voxel_size: float | None,
                         n_frames_per_fragment: int | None, depth_scale: float | None,
-                        depth_max: float | str | None, seed: int | None, quiet: bool) -> None:
+                        depth_max: float | str | None, seed: int | None, no_preview: bool,
+                        quiet: bool) -> None:
     """Reconstruct an RGB-D folder or a fragment folder INPUT into --out.
 
     Without INPUT it runs on the demo sequence: a 150-frame synthetic scan generated once
@@ -55,7 +58,8 @@ def reconstruct_command(input: Path | None, out: Path, config_path: Path | None,
     """
     overrides = {"global_registration": backend, "geotransformer_weights": weights,
                  "voxel_size": voxel_size, "n_frames_per_fragment": n_frames_per_fragment,
-                 "depth_scale": depth_scale, "depth_max": depth_max, "seed": seed}
+                 "depth_scale": depth_scale, "depth_max": depth_max, "seed": seed,
+                 "render_preview": False if no_preview else None}
     try:
         raw = read_config_file(config_path) if config_path else {}
         raw.update({k: v for k, v in overrides.items() if v is not None})

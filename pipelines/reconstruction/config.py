@@ -170,9 +170,17 @@ class FrameLevelSettings(_Section):
     frame_level_optimization: bool = setting(True, "bool", ("scene",), open3d=False)
 
 
+@dataclass(frozen=True)
+class OutputSettings(_Section):
+    """What the run writes beyond the scene: scene/preview.png, an offscreen render (a few
+    seconds per run; off for batch runs that do not look at it)."""
+    render_preview: bool = setting(True, "bool", open3d=False)
+
+
 SECTIONS = {"input": InputSettings, "odometry": OdometrySettings, "fragments": FragmentSettings,
             "registration": RegistrationSettings, "optimization": OptimizationSettings,
-            "refinement": RefinementSettings, "frames": FrameLevelSettings}
+            "refinement": RefinementSettings, "frames": FrameLevelSettings,
+            "output": OutputSettings}
 
 
 @dataclass(frozen=True)
@@ -185,6 +193,7 @@ class ReconstructionConfig:
     optimization: OptimizationSettings = OptimizationSettings()
     refinement: RefinementSettings = RefinementSettings()
     frames: FrameLevelSettings = FrameLevelSettings()
+    output: OutputSettings = OutputSettings()
 
     @classmethod
     def from_open3d(cls, keys: Mapping[str, Any]) -> "ReconstructionConfig":

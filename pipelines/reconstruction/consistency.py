@@ -88,14 +88,6 @@ class _Forest:
             s, t = self.parent[s], self.parent[t]
         return up_s + up_t
 
-    def hops(self, s: int, t: int) -> int:
-        """The number of tree edges between s and t of one component."""
-        count = 0
-        while s != t:
-            if self.depth[s] < self.depth[t]:
-                s, t = t, s
-            s, count = self.parent[s], count + 1
-        return count
 
 def deviation(a: np.ndarray, b: np.ndarray, centre: np.ndarray) -> float:
     """How far motions `a` and `b` move the point `centre` apart, plus their rotation angle
@@ -189,7 +181,7 @@ class _Hypotheses:
     def limit(self, forest: _Forest, pair: tuple[int, int]) -> float:
         """The tolerance on an edge: grows with the square root of its tree path, up to
         `MAX_PATH_GROWTH` times the tolerance (a deep tree must not let wrong edges by)."""
-        return self.tolerance * min(np.sqrt(max(forest.hops(*pair), 1)), MAX_PATH_GROWTH)
+        return self.tolerance * min(np.sqrt(max(len(forest.path(*pair)), 1)), MAX_PATH_GROWTH)
 
     def trusted(self, first: set[tuple[int, int]] = frozenset()) -> list[tuple[int, int]]:
         """The edges of `first`, then the others, each by agreeing triangles and overlap."""

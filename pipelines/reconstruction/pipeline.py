@@ -397,7 +397,8 @@ def reconstruct(input: str | Path, out: str | Path,
             run.stage("frames", [FRAME_POSE_GRAPH_OPTIMIZED], lambda: optimize_frames(run))
         run.stage("scene", [SCENE_MESH, SCENE_POINTS, SCENE_GLB, TRAJECTORY_LOG,
                             TRAJECTORY_TUM], lambda: integrate(run))
-        run.stage("preview", [SCENE_PREVIEW], lambda: preview(run))
+        if settings.output.render_preview:
+            run.stage("preview", [SCENE_PREVIEW], lambda: preview(run))
     run.report.update({
         "input": str(Path(input)), "input_kind": "rgbd" if isinstance(source, RGBDSequence)
         else "fragments", "config": settings.to_open3d(), "depth_max_auto": depth_max_auto,
@@ -406,7 +407,8 @@ def reconstruct(input: str | Path, out: str | Path,
         "stale_temporary_files_removed": stale,
         "frame_level_optimization_used": _frame_level(run),
         "outputs": {"mesh": SCENE_MESH, "points": SCENE_POINTS, "glb": SCENE_GLB,
-                    "preview": SCENE_PREVIEW, "trajectory_log": TRAJECTORY_LOG,
+                    "preview": SCENE_PREVIEW if settings.output.render_preview else None,
+                    "trajectory_log": TRAJECTORY_LOG,
                     "trajectory_tum": TRAJECTORY_TUM,
                     "pose_graphs": [GLOBAL_POSE_GRAPH, GLOBAL_POSE_GRAPH_OPTIMIZED,
                                     REFINED_POSE_GRAPH, REFINED_POSE_GRAPH_OPTIMIZED]
