@@ -240,11 +240,19 @@ def optimize_global_pose_graph(graph: o3d.pipelines.registration.PoseGraph,
 
 
 def _optimize(run: _Run, source: str, target: str) -> dict[str, Any]:
-    graph = read_pose_graph(run.out / source)
+    """The pose graph in file `source`, optimised into file `target`; its counts."""
+    return _optimize_graph(run, read_pose_graph(run.out / source), target)[0]
+
+
+def _optimize_graph(run: _Run, graph: o3d.pipelines.registration.PoseGraph, target: str
+                    ) -> tuple[dict[str, Any], o3d.pipelines.registration.PoseGraph]:
+    """`graph` optimised and written to `target`: the counts (edges in and out, loop
+    closures pruned) and the optimised graph."""
     optimized = optimize_global_pose_graph(graph, run.config)
     write_pose_graph(run.out / target, optimized)
-    return {"edges_in": len(graph.edges), "edges_out": len(optimized.edges),
-            "loop_closures_pruned": count_loop_closures(graph) - count_loop_closures(optimized)}
+    return ({"edges_in": len(graph.edges), "edges_out": len(optimized.edges),
+             "loop_closures_pruned": count_loop_closures(graph) - count_loop_closures(optimized)},
+            optimized)
 
 
 def refine(run: _Run) -> dict[str, Any]:
@@ -260,25 +268,26 @@ def refine(run: _Run) -> dict[str, Any]:
                                               discovered, lambda: bar.update(),
                                               from_edges=isinstance(run.source, FragmentSet))
     write_pose_graph(run.out / REFINED_POSE_GRAPH, refined)
-    optimization = _optimize(run, REFINED_POSE_GRAPH, REFINED_POSE_GRAPH_OPTIMIZED)
+    optimization, optimized = _optimize_graph(run, refined, REFINED_POSE_GRAPH_OPTIMIZED)
     summary = {"edges_refined": len(refined.edges), "icp_kept_initial": diverged,
                "loop_closures_discovered": [[run.graph_nodes[s], run.graph_nodes[t]]
                                             for s, t in discovered]}
     if isinstance(run.source, FragmentSet):
-        summary["edges_off_placement"] = _drop_edges_off_placement(run, refined, clouds)
+        summary["edges_off_placement"] = _drop_edges_off_placement(run, refined, optimized,
+                                                                   clouds)
         if summary["edges_off_placement"]:
-            optimization = _optimize(run, REFINED_POSE_GRAPH, REFINED_POSE_GRAPH_OPTIMIZED)
+            optimization, _ = _optimize_graph(run, refined, REFINED_POSE_GRAPH_OPTIMIZED)
     return {**summary, **optimization}
 
 
 def _drop_edges_off_placement(run: _Run, refined: o3d.pipelines.registration.PoseGraph,
+                              optimized: o3d.pipelines.registration.PoseGraph,
                               clouds: Sequence[o3d.geometry.PointCloud]
                               ) -> list[dict[str, Any]]:
-    """Fragment folders: refined edges that the optimised placement contradicts and that
-    the other edges can spare (`consistency.edges_off_placement`) leave `refined`, which is
-    written again for the caller to optimise again. Returns them (fragment numbers, metres
-    off)."""
-    optimized = read_pose_graph(run.out / REFINED_POSE_GRAPH_OPTIMIZED)
+    """Fragment folders: refined edges that the placement `optimized` (the optimisation of
+    `refined`) contradicts and that the other edges can spare
+    (`consistency.edges_off_placement`) leave `refined`, which is written again for the
+    caller to optimise again. Returns them (fragment numbers, metres off)."""
     edges = [(e.source_node_id, e.target_node_id, np.asarray(e.transformation))
              for e in optimized.edges]
     off = edges_off_placement(edges, [np.asarray(n.pose) for n in optimized.nodes],
