@@ -5,6 +5,7 @@ import dataclasses
 
 import numpy as np
 import open3d as o3d
+import pytest
 
 from conftest import require_shared
 from pipelines.io_formats import read_gt_log, read_overlap_log
@@ -41,10 +42,18 @@ def test_fused_fragment_sits_in_its_first_cameras_frame():
     assert np.median(fragment.points[:, 2]) > 0.5        # in front of the camera
 
 
-def test_slab_pairs_of_a_real_scan_have_exact_ground_truth(tmp_path):
-    scan = require_shared("assets", "pcl_real_scans", "office1.pcd")
-    assert build_scan_scene("office", scan, tmp_path, 2, seed=0) >= 2
-    scene = tmp_path / "office"
+@pytest.mark.parametrize("scan, vertical, window", [
+    (("pcl_real_scans", "office1.pcd"), 1, None),
+    (("pcl_real_scans", "room_scan1.pcd"), 2, 2.5),       # a 29 x 14 m hall: windows
+])
+def test_slab_pairs_of_a_real_scan_have_exact_ground_truth(tmp_path, scan, vertical, window):
+    path = require_shared("assets", *scan)
+    assert build_scan_scene("scan", path, tmp_path, 2, 0, vertical, window) >= 2
+    scene = tmp_path / "scan"
+    if window is not None:       # each slab lies within its window (plus the slab's motion)
+        for fragment in scene.glob("cloud_bin_*.ply"):
+            extent = np.ptp(np.asarray(_cloud(fragment).points), axis=0)
+            assert extent.max() < 2 * window + 1.0
     for (i, j), motion in read_gt_log(scene / "gt.log").matrices.items():
         source, target = _cloud(scene / f"cloud_bin_{j}.ply"), _cloud(scene / f"cloud_bin_{i}.ply")
         aligned = o3d.pipelines.registration.evaluate_registration(source, target, 0.03, motion)

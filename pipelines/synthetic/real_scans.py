@@ -9,9 +9,10 @@ these pairs carry real sensor noise and real clutter, none of it from the 3DMatc
   aligned to the frame before it by point-to-plane ICP started from the motion-capture motion
   (kept only when ICP converges close to it), and each fragment pair's ground truth is the
   motion-capture motion refined by ICP of the two fragments (again kept only when close).
-- **Single organised Kinect scans** (PCL): two overlapping slabs cut from one scan, each
-  voxelised on its own grid and moved into a frame of its own: exact ground truth, real
-  noise and clutter.
+- **Single real scans** (PCL's Kinect frames and laser scans of a hall, UW RGB-D Scenes v2's
+  fused scene 03): two overlapping slabs cut from one scan (from a room-sized window of the
+  hall), each voxelised on its own grid and moved into a frame of its own: exact ground
+  truth, real noise and clutter.
 
 Output: the 3DMatch fragment layout the trainer reads (`<scene>/cloud_bin_<i>.ply`, gt.log
 of the pairs above the overlap floor, gt_overlap.log, gt.info), one scene per sequence or
@@ -177,21 +178,26 @@ def build_tum_scene(sequence: TumSequence, out: Path) -> int:
                        refine_pairs=True)
 
 
-def scan_slabs(points: np.ndarray, rng: np.random.Generator, pairs: int
-               ) -> tuple[list[Fragment], list[np.ndarray]]:
+def scan_slabs(points: np.ndarray, rng: np.random.Generator, pairs: int, vertical: int = 1,
+               window: float | None = None) -> tuple[list[Fragment], list[np.ndarray]]:
     """`pairs` overlapping slab pairs of one scan and each slab's slab-to-scan pose. Along a
-    random horizontal direction the first slab keeps the lower share (55-80 %), the second
-    the upper; each is voxelised on a grid of its own (random offset) and moved into a frame
-    of its own by a random rigid motion. Scans carry no normals, so the slabs' normals are
-    a placeholder (+z); training reads the points only."""
+    random horizontal direction (`vertical`: the scan's up axis, y in camera frames) the
+    first slab keeps the lower share (55-80 %), the second the upper; each is voxelised on a
+    grid of its own (random offset) and moved into a frame of its own by a random rigid
+    motion. With `window` (metres) each pair is cut from the points within that horizontal
+    distance of a random scan point, so a scan of a whole hall gives fragments of room size.
+    Scans carry no normals, so the slabs' normals are a placeholder (+z); training reads the
+    points only."""
+    across, along = (axis for axis in range(3) if axis != vertical)
     fragments, poses = [], []
     for _ in range(pairs):
+        part = points if window is None else _window(points, rng, (across, along), window)
         angle, keep = rng.uniform(0, 2 * np.pi), rng.uniform(0.55, 0.8)
-        heights = points[:, 0] * np.cos(angle) + points[:, 2] * np.sin(angle)
+        heights = part[:, across] * np.cos(angle) + part[:, along] * np.sin(angle)
         low, high = np.quantile(heights, [keep, 1 - keep])
         for mask in (heights <= low, heights >= high):
             offset = rng.uniform(0, FRAGMENT_VOXEL, 3)
-            chosen = points[mask] + offset
+            chosen = part[mask] + offset
             normals = np.tile([0.0, 0.0, 1.0], (len(chosen), 1))
             slab = voxelise(chosen, np.zeros_like(chosen), normals, FRAGMENT_VOXEL)
             motion = np.eye(4)     # scan -> slab frame
@@ -203,19 +209,43 @@ def scan_slabs(points: np.ndarray, rng: np.random.Generator, pairs: int
     return fragments, poses
 
 
-def build_scan_scene(name: str, cloud_path: Path, out: Path, pairs: int, seed: int) -> int:
+def _window(points: np.ndarray, rng: np.random.Generator, horizontal: tuple[int, int],
+            radius: float) -> np.ndarray:
+    """The points within `radius` (horizontally) of a random one of them."""
+    offsets = points[:, horizontal] - points[rng.integers(len(points)), horizontal]
+    return points[np.einsum("ij,ij->i", offsets, offsets) < radius ** 2]
+
+
+@dataclass(frozen=True)
+class RealScan:
+    """A real single scan of ../shared/assets cut into slab pairs (`scan_slabs`): its path in
+    the assets folder, its up axis, the window radius for scans larger than a room."""
+    path: str
+    vertical: int = 1
+    window: float | None = None
+
+
+def build_scan_scene(name: str, cloud_path: Path, out: Path, pairs: int, seed: int,
+                     vertical: int = 1, window: float | None = None) -> int:
     """Slab pairs of one real scan as a scene (exact ground truth); returns its pair count."""
     points = np.asarray(o3d.io.read_point_cloud(str(cloud_path)).points)
     points = points[np.isfinite(points).all(1)]
     if len(points) < 1000:
         raise ValueError(f"{cloud_path}: {len(points)} finite points; not a usable scan")
-    fragments, poses = scan_slabs(points, np.random.default_rng(seed), pairs)
+    fragments, poses = scan_slabs(points, np.random.default_rng(seed), pairs, vertical, window)
     return write_scene(out / name, fragments, poses, refine_pairs=False)
 
 
-#: The real single-view scans of ../shared/assets/pcl_real_scans cut into slab pairs.
-PCL_SCANS = {"pcl-office1": "office1.pcd", "pcl-table-mug": "table_scene_mug_stereo_textured.pcd",
-             **{f"pcl-capture{k}": f"pairwise/capture000{k}.pcd" for k in range(1, 6)}}
+#: The real single scans of ../shared/assets cut into slab pairs: PCL's Kinect frames (camera
+#: frames, y vertical), its two laser scans of one hall (z up, 29 x 14 m: cut into windows of
+#: 2.5 m radius) and UW RGB-D Scenes v2's fused cloud of scene 03 (y vertical).
+REAL_SCANS = {"pcl-office1": RealScan("pcl_real_scans/office1.pcd"),
+              "pcl-table-mug": RealScan("pcl_real_scans/table_scene_mug_stereo_textured.pcd"),
+              **{f"pcl-capture{k}": RealScan(f"pcl_real_scans/pairwise/capture000{k}.pcd")
+                 for k in range(1, 6)},
+              **{f"pcl-room-scan{k}": RealScan(f"pcl_real_scans/room_scan{k}.pcd", 2, 2.5)
+                 for k in (1, 2)},
+              "uw-scene03": RealScan("object_meshes/rgbd_scenes_v2_real/03_ascii.ply")}
 SLAB_PAIRS_PER_SCAN = 6
 
 
@@ -234,12 +264,13 @@ def build_asset_scenes(assets: str | Path, out: str | Path, progress: bool = Fal
     """Every real training scene of ../shared/assets into `out` (3DMatch layout); scenes
     already written (their gt.log present) are kept. Returns the pair count per scene."""
     assets, out = Path(assets), Path(out)
-    if not (assets / "tum_fr1_rpy").is_dir() or not (assets / "pcl_real_scans").is_dir():
-        raise ValueError(f"{assets} is not the assets folder (expected tum_fr1_rpy/, "
-                         "tum_fr3_cabinet_keyframes/ and pcl_real_scans/ in it, as in ../shared/assets)")
+    folders = ("tum_fr1_rpy", "tum_fr3_cabinet_keyframes", "pcl_real_scans", "object_meshes")
+    if not all((assets / folder).is_dir() for folder in folders):
+        raise ValueError(f"{assets} is not the assets folder (expected {', '.join(folders)} "
+                         "in it, as in ../shared/assets)")
     sequences = asset_sequences(assets)
     counts: dict[str, int] = {}
-    with tqdm(total=len(sequences) + len(PCL_SCANS), desc="real scenes", unit="scene",
+    with tqdm(total=len(sequences) + len(REAL_SCANS), desc="real scenes", unit="scene",
               disable=None if progress else True) as bar:
         def build(name: str, make, *args) -> None:
             gt_log = out / name / "gt.log"
@@ -247,7 +278,7 @@ def build_asset_scenes(assets: str | Path, out: str | Path, progress: bool = Fal
             bar.update()
         for sequence in sequences:
             build(sequence.name, build_tum_scene, sequence, out)
-        for index, (name, scan) in enumerate(PCL_SCANS.items()):
-            build(name, build_scan_scene, name, assets / "pcl_real_scans" / scan, out,
-                  SLAB_PAIRS_PER_SCAN, index)
+        for index, (name, scan) in enumerate(REAL_SCANS.items()):
+            build(name, build_scan_scene, name, assets / scan.path, out, SLAB_PAIRS_PER_SCAN,
+                  index, scan.vertical, scan.window)
     return counts
