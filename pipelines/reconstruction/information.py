@@ -76,10 +76,15 @@ def point_to_plane_hessian(source: o3d.geometry.PointCloud, target: o3d.geometry
     return jacobian.T @ jacobian, len(jacobian)
 
 
+def with_prior(hessian: np.ndarray) -> np.ndarray:
+    """An edge's information from its point-to-plane Hessian: plus the identity, a weak prior
+    so that directions no correspondence constrains are not singular."""
+    return hessian + np.identity(6)
+
+
 def edge_information(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
                      transformation: np.ndarray, max_distance: float) -> tuple[np.ndarray, int]:
-    """Pose-graph information of the edge source -> target -- the point-to-plane Hessian plus
-    the identity (a weak prior, so that directions no correspondence constrains are not
-    singular) -- and the number of correspondences."""
+    """Pose-graph information of the edge source -> target (`with_prior` of the point-to-plane
+    Hessian) and the number of correspondences."""
     hessian, matched = point_to_plane_hessian(source, target, transformation, max_distance)
-    return hessian + np.identity(6), matched
+    return with_prior(hessian), matched

@@ -22,7 +22,7 @@ from .config import ReconstructionConfig
 from .icp import ICP_RULES, multiscale_icp
 from .optimization import relative_pose
 from .pair_cache import PairCache
-from .registration import verification_clouds, verify_pair
+from .registration import pair_verdict, verification_clouds
 
 reg = o3d.pipelines.registration
 REFINE_ITERATIONS = [50, 30, 14]
@@ -41,8 +41,8 @@ def discover_loop_closures(clouds: Sequence[o3d.geometry.PointCloud], optimized:
         for t in range(s + 1, len(clouds)):
             if (s, t) in linked:
                 continue
-            _, overlap = verify_pair(verification[s], verification[t],
-                                     relative_pose(optimized, s, t), voxel)
+            _, overlap, _ = pair_verdict(verification[s], verification[t],
+                                         relative_pose(optimized, s, t), voxel)
             if overlap >= config.registration.min_overlap_ratio:
                 found.append((s, t))
     return found

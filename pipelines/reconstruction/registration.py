@@ -27,7 +27,7 @@ from .backends import backend_settings, register_global
 from .config import ReconstructionConfig
 from .consistency import contradicted_edges
 from .icp import ICP_RULES, multiscale_icp
-from .information import point_to_plane_terms
+from .information import point_to_plane_terms, with_prior
 from .numerics import quantize_information, quantize_transform
 from .pair_cache import PairCache
 
@@ -41,26 +41,20 @@ def verification_clouds(clouds: Sequence[o3d.geometry.PointCloud],
     return [downsample_with_normals(cloud, voxel) for cloud in clouds]
 
 
-def verify_pair(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
-                transformation: np.ndarray, voxel: float) -> tuple[np.ndarray, float]:
-    """Information and overlap ratio of verification clouds `source` -> `target` aligned by
-    `transformation` (correspondences within 1.4 voxels)."""
-    information, overlap, _ = pair_verdict(source, target, transformation, voxel)
-    return information, overlap
-
-
 def pair_verdict(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
                  transformation: np.ndarray, voxel: float) -> tuple[np.ndarray, float, dict]:
-    """`verify_pair`'s information and overlap, and what else the geometry says of the
-    aligned pair, from the same correspondences: their RMS residual (metres) and how well the
-    weakest motion direction is pinned (the smallest eigenvalue of the point-to-plane
-    information per correspondence: near 0 for two parallel planes that may slide)."""
+    """What the geometry says of verification clouds `source` -> `target` aligned by
+    `transformation`, from their correspondences within 1.4 voxels: the edge information,
+    the overlap ratio (matched share of the smaller cloud), and their RMS residual (metres)
+    and how well the weakest motion direction is pinned (the smallest eigenvalue of the
+    point-to-plane information per correspondence: near 0 for two parallel planes that may
+    slide)."""
     jacobian, distances = point_to_plane_terms(source, target, transformation, 1.4 * voxel)
     hessian, matched = jacobian.T @ jacobian, len(jacobian)
     smaller = min(len(source.points), len(target.points))
     weakest = float(np.linalg.eigvalsh(hessian)[0]) / max(matched, 1)
     rmse = float(np.sqrt(np.mean(distances ** 2))) if matched else 0.0
-    return (quantize_information(hessian + np.identity(6)), matched / max(smaller, 1),
+    return (quantize_information(with_prior(hessian)), matched / max(smaller, 1),
             {"inlier_rmse": round(rmse, 6), "weakest_direction": round(max(weakest, 0.0), 6)})
 
 
