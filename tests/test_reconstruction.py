@@ -313,6 +313,32 @@ def test_geotransformer_cache_key_follows_the_weight_file(tmp_path):
     as_other = backend_settings("geotransformer", config.replace(geotransformer_weights=str(other)))
     assert as_copy["weights_digest"] == bundled["weights_digest"]
     assert as_other["weights_digest"] != bundled["weights_digest"]
+    # More network passes are other answers; one pass keys pairs as it always did.
+    assert "orientations" not in bundled
+    assert backend_settings("geotransformer", config.replace(geotransformer_orientations=3)) == {
+        **bundled, "orientations": 3}
+
+
+def test_geotransformer_back_end_runs_the_configured_network_passes():
+    """`geotransformer_orientations` reaches the model: the back-end's answer is the one of
+    `registration_geotransformer` with that many passes, and it registers the real demo
+    pair with its source turned by 150 degrees (one pass of the bundled weights is off by
+    metres there)."""
+    import o3d_geotr
+    from pipelines.reconstruction.backends import geotransformer_model, register_global
+    from pipelines.reconstruction.config import load_config
+    folder = SHARED / "data" / "demo_pair"
+    source, target = (o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.load(folder / name)))
+                      for name in ("src.npy", "ref.npy"))
+    turn = np.identity(4)
+    turn[:3, :3] = o3d.geometry.get_rotation_matrix_from_axis_angle([0.0, 0.0, np.radians(150)])
+    source.transform(turn)
+    config = load_config(None, {"geotransformer_orientations": 3})
+    answer = register_global("geotransformer", source, target, config).transformation
+    np.testing.assert_allclose(answer, o3d_geotr.registration_geotransformer(
+        source, target, model=geotransformer_model(""), orientations=3).transformation)
+    truth = np.load(folder / "gt.npy") @ np.linalg.inv(turn)
+    assert np.linalg.norm(answer[:3, 3] - truth[:3, 3]) < 0.2
 
 
 def test_every_fragment_left_out_is_named_with_its_reason():

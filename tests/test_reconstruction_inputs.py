@@ -243,15 +243,16 @@ def test_config_sections_round_trip_open3d_keys():
 
 
 def test_stage_resume_keys_depend_on_the_same_settings():
-    """Resume keys (hashes of each stage's settings) stay those of earlier runs, so runs
-    made with the flat config resume: the sets are as the stages read them."""
+    """Resume keys hash the settings each stage reads, the same sets as the stages read
+    them, so runs made with the flat config resume."""
     assert STAGE_SETTINGS["optimization"] == ("voxel_size", "preference_loop_closure_registration",
                                               "edge_prune_threshold")
     assert set(STAGE_SETTINGS["scene"]) == {"tsdf_cubic_size", "sdf_trunc", "block_count",
                                             "depth_max", "depth_scale", "frame_rate",
                                             "frame_level_optimization"}
     assert set(STAGE_SETTINGS["registration"]) == {
-        "voxel_size", "global_registration", "geotransformer_weights", "min_overlap_ratio",
+        "voxel_size", "global_registration", "geotransformer_weights",
+        "geotransformer_orientations", "min_overlap_ratio",
         "ransac_max_iteration", "ransac_confidence", "seed", "icp_method"}
     assert STAGE_SETTINGS["preview"] == ()
 

@@ -113,7 +113,8 @@ def register_pair(backend: str, source: o3d.geometry.PointCloud, target: o3d.geo
     start = time.perf_counter()
     if backend == "geotransformer":
         match = geotransformer_model(config.registration.geotransformer_weights).match(
-            source, target, seed=config.registration.seed)
+            source, target, seed=config.registration.seed,
+            orientations=config.registration.geotransformer_orientations)
         seconds = time.perf_counter() - start
         return match.transformation, seconds, (np.asarray(match.source_points),
                                                np.asarray(match.target_points))

@@ -35,8 +35,11 @@ def backend_settings(backend: str, config: ReconstructionConfig) -> dict[str, An
     if backend == "kiss-matcher":
         return {"voxel_size": config.registration.voxel_size}
     weights = config.registration.geotransformer_weights
-    return {"weights": weights, "seed": config.registration.seed,
-            "weights_digest": digest_of(Path(weights) if weights else DEFAULT_WEIGHTS)}
+    settings = {"weights": weights, "seed": config.registration.seed,
+                "weights_digest": digest_of(Path(weights) if weights else DEFAULT_WEIGHTS)}
+    orientations = config.registration.geotransformer_orientations
+    # One pass (the default) keys pairs as before the setting existed: their answers stand.
+    return settings if orientations == 1 else {**settings, "orientations": orientations}
 
 
 @functools.lru_cache(maxsize=2)
@@ -83,4 +86,4 @@ def register_global(backend: str, source: o3d.geometry.PointCloud,
     import o3d_geotr
     return o3d_geotr.registration_geotransformer(
         source, target, model=geotransformer_model(config.registration.geotransformer_weights),
-        seed=config.registration.seed)
+        seed=config.registration.seed, orientations=config.registration.geotransformer_orientations)

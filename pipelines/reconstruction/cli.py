@@ -36,6 +36,10 @@ def metres_or_auto(value: str) -> float | str:
               help="Loop-closure registration back-end [config: global_registration; "
                    "default geotransformer].")
 @click.option("--weights", help="GeoTransformer weights [config: geotransformer_weights].")
+@click.option("--orientations", type=click.IntRange(min=1),
+              help="GeoTransformer network passes per pair over rotated copies of the source "
+                   "[geotransformer_orientations; default 1; e.g. 3 for fragments in "
+                   "arbitrary frames, 3x the time].")
 @click.option("--voxel-size", type=float, help="Registration voxel, metres [voxel_size].")
 @click.option("--n-frames-per-fragment", type=int, help="[n_frames_per_fragment]")
 @click.option("--depth-scale", type=float, help="Depth units per metre [depth_scale].")
@@ -47,7 +51,8 @@ def metres_or_auto(value: str) -> float | str:
               help="Do not render scene/preview.png [render_preview: false].")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def reconstruct_command(input: Path | None, out: Path, config_path: Path | None,
-                        backend: str | None, weights: str | None, voxel_size: float | None,
+                        backend: str | None, weights: str | None, orientations: int | None,
+                        voxel_size: float | None,
                         n_frames_per_fragment: int | None, depth_scale: float | None,
                         depth_max: float | str | None, seed: int | None, no_preview: bool,
                         quiet: bool) -> None:
@@ -57,6 +62,7 @@ def reconstruct_command(input: Path | None, out: Path, config_path: Path | None,
     into $O3D_GEOTR_CACHE/demo_sequence (default ~/.cache/o3d_geotr/demo_sequence).
     """
     overrides = {"global_registration": backend, "geotransformer_weights": weights,
+                 "geotransformer_orientations": orientations,
                  "voxel_size": voxel_size, "n_frames_per_fragment": n_frames_per_fragment,
                  "depth_scale": depth_scale, "depth_max": depth_max, "seed": seed,
                  "render_preview": False if no_preview else None}
