@@ -6,6 +6,7 @@ correspondence_set are Open3D's own evaluation at `max_correspondence_distance`.
 """
 from __future__ import annotations
 
+import functools
 import numbers
 import time
 import warnings
@@ -43,19 +44,30 @@ MIN_INPUT_POINTS = 16
 class Correspondences:
     """Point correspondences found by GeoTransformer, for users who run their own solver.
 
-    Points are in the caller's units and frames; indices point into the clouds the caller
-    passed (nearest input point of each matched fine-level point).
+    Points are in the caller's units and frames; `source_indices` / `target_indices` point
+    into the clouds the caller passed (nearest input point of each matched fine-level point),
+    found when first read: a nearest-neighbour search over both input clouds that `register`
+    does not need.
     """
     source_points: np.ndarray          # (C, 3)
     target_points: np.ndarray          # (C, 3)
     scores: np.ndarray                 # (C,) matching confidence
-    source_indices: np.ndarray         # (C,) int64
-    target_indices: np.ndarray         # (C,) int64
     transformation: np.ndarray         # (4, 4) source -> target, from the chosen estimation
     timings: dict = field(default_factory=dict)   # seconds per step
     counts: dict = field(default_factory=dict)    # points / superpoints seen by the network
     network_voxel_size: float | None = None       # caller units; None: points as given
     threads: int | None = None                    # torch threads the call ran with
+    clouds: tuple[_Cloud, _Cloud] | None = field(default=None, repr=False, compare=False)
+
+    @functools.cached_property
+    def source_indices(self) -> np.ndarray:
+        """(C,) int64: the caller's source row nearest each of `source_points`."""
+        return _nearest_rows(self.clouds[0], self.source_points)
+
+    @functools.cached_property
+    def target_indices(self) -> np.ndarray:
+        """(C,) int64: the caller's target row nearest each of `target_points`."""
+        return _nearest_rows(self.clouds[1], self.target_points)
 
     def as_vector2i(self) -> o3d.utility.Vector2iVector:
         """(source, target) index pairs, as Open3D's `correspondence_set` holds them."""
@@ -249,9 +261,9 @@ class GeoTransformerRegistration:
             progress(f"estimation: {estimation}")
             transform = _estimate(src_pts, ref_pts, scores, estimation, self.cfg.lgr.acceptance_radius / factor, seed)
         timings["estimation"] = time.perf_counter() - t0
-        return Correspondences(src_pts, ref_pts, scores, _nearest_rows(inputs.source, src_pts),
-                               _nearest_rows(inputs.target, ref_pts), transform, timings,
-                               best.counts, inputs.voxel_size, torch.get_num_threads())
+        return Correspondences(src_pts, ref_pts, scores, transform, timings, best.counts,
+                               inputs.voxel_size, torch.get_num_threads(),
+                               (inputs.source, inputs.target))
 
     def _forward(self, src_points: np.ndarray, ref_points: np.ndarray, timings: dict):
         """(pyramid, raw network output) of one pass on network-frame points."""

@@ -80,12 +80,14 @@ class GeoTransformer(nn.Module):
                                      tensors(pyramid.subsampling), tensors(pyramid.upsampling))
         n_ref_c = int(pyramid.lengths[-1][0])
         n_ref_f = int(pyramid.lengths[self.cfg.fine_stage][0])
+        n_ref = int(pyramid.lengths[0][0])
         points_c, points_f = points[-1], points[self.cfg.fine_stage]
         ref_c, src_c = self.transformer(points_c[:n_ref_c], points_c[n_ref_c:], coarse[:n_ref_c],
                                         coarse[n_ref_c:], tabulated=self.tabulated_embedding)
         out = {"ref_feats_c_backbone": coarse[:n_ref_c], "src_feats_c_backbone": coarse[n_ref_c:],
                "ref_feats_c": F.normalize(ref_c, p=2, dim=1),
-               "src_feats_c": F.normalize(src_c, p=2, dim=1)}
+               "src_feats_c": F.normalize(src_c, p=2, dim=1),
+               "ref_points": points[0][:n_ref], "src_points": points[0][n_ref:]}
         for side, c_rows, f_rows in (("ref", slice(None, n_ref_c), slice(None, n_ref_f)),
                                      ("src", slice(n_ref_c, None), slice(n_ref_f, None))):
             _, masks, knn, knn_masks = point_to_node_partition(
@@ -107,7 +109,8 @@ class GeoTransformer(nn.Module):
         scores = self.optimal_transport(scores, ref_masks, src_masks)
         lgr_scores = scores if self.cfg.lgr.use_dustbin else scores[:, :-1, :-1]
         ref_corr, src_corr, corr_scores, transform = local_to_global_registration(
-            ref_pts, src_pts, ref_masks, src_masks, lgr_scores, node_scores, self.cfg.lgr)
+            ref_pts, src_pts, ref_masks, src_masks, lgr_scores, node_scores, self.cfg.lgr,
+            enc["ref_points"], enc["src_points"])
         return {"matching_scores": scores, "ref_node_corr_knn_indices": ref_idx,
                 "src_node_corr_knn_indices": src_idx, "ref_corr_points": ref_corr,
                 "src_corr_points": src_corr, "corr_scores": corr_scores,

@@ -9,6 +9,7 @@ import torch
 
 from ..matching.optimal_transport import INF, masked_exp, valid_first
 from .procrustes import apply_transform, weighted_procrustes
+from .verification import even_sample, overlap_candidates, verified_choice
 
 # Residual entries verified at once: about 1 MB of float32 residual vectors (H x C x 3),
 # 2 MB of float64 squared residuals (H x C).
@@ -26,6 +27,17 @@ class LGRConfig:
     correspondence_threshold: int = 3
     correspondence_limit: int | None = None
     num_refinement_steps: int = 5
+    # Geometric verification on the clouds (`verification`; 0: off, the paper's LGR): this
+    # many local hypotheses, chosen on an occupancy grid of cells verify_cell grown by
+    # verify_dilation cells, refined and judged with LGR's answer by the share of
+    # verify_points source points within verify_radius of the target (network units), among
+    # those that keep verify_support of the correspondences LGR's answer keeps.
+    verify_candidates: int = 0
+    verify_cell: float = 0.1
+    verify_dilation: int = 1
+    verify_radius: float = 0.05
+    verify_points: int = 512
+    verify_support: float = 0.5
 
 
 def correspondence_matrix(score_mat: torch.Tensor, ref_masks: torch.Tensor, src_masks: torch.Tensor,
@@ -157,12 +169,41 @@ def local_hypotheses(ref_points, src_points, scores, patch_of, num_patches: int,
     return weighted_procrustes(batch_src, batch_ref, batch_scores)
 
 
+def refine_transforms(ref_points: torch.Tensor, src_points: torch.Tensor, scores: torch.Tensor,
+                      transforms: torch.Tensor, cfg: LGRConfig) -> torch.Tensor:
+    """LGR's refinement: N_r rounds of SVD weighted by the scores of the correspondences
+    within the acceptance radius, of a (4, 4) transform or of each of (H, 4, 4)."""
+    batched = transforms.ndim == 3
+    src_fit = src_points.expand(len(transforms), -1, -1) if batched else src_points
+    ref_fit = ref_points.expand(len(transforms), -1, -1) if batched else ref_points
+    transform = transforms
+    for _ in range(cfg.num_refinement_steps):
+        weights = inlier_scores(ref_points, src_points, scores, transform, cfg.acceptance_radius)
+        transform = weighted_procrustes(src_fit, ref_fit, weights)
+    return transform
+
+
+def verified_transform(transform: torch.Tensor, hypotheses: torch.Tensor, ref_points: torch.Tensor,
+                       src_points: torch.Tensor, scores: torch.Tensor, ref_cloud: torch.Tensor,
+                       src_cloud: torch.Tensor, cfg: LGRConfig) -> torch.Tensor:
+    """LGR's refined `transform`, or the local hypothesis, refined as it is, that the clouds
+    bear out better (`verification`); `ref_points` / `src_points` / `scores`: the
+    correspondences LGR verifies on."""
+    sample = even_sample(src_cloud, cfg.verify_points)
+    chosen = hypotheses[overlap_candidates(hypotheses, ref_cloud, sample, cfg)]
+    candidates = torch.cat([transform[None], refine_transforms(ref_points, src_points, scores, chosen, cfg)])
+    support = inlier_counts(ref_points, src_points, candidates, cfg.acceptance_radius)
+    return candidates[verified_choice(candidates, support, ref_cloud, sample, cfg)]
+
+
 def local_to_global_registration(ref_knn_points: torch.Tensor, src_knn_points: torch.Tensor,
                                  ref_knn_masks: torch.Tensor, src_knn_masks: torch.Tensor,
                                  matching_scores: torch.Tensor, node_scores: torch.Tensor,
-                                 cfg: LGRConfig):
+                                 cfg: LGRConfig, ref_cloud: torch.Tensor | None = None,
+                                 src_cloud: torch.Tensor | None = None):
     """Patch points (B, K, 3), masks (B, K), log-assignment (B, K, K) (dustbin removed unless
-    cfg.use_dustbin) -> (ref_corr_points, src_corr_points, corr_scores, transform 4x4)."""
+    cfg.use_dustbin) -> (ref_corr_points, src_corr_points, corr_scores, transform 4x4).
+    `ref_cloud` / `src_cloud`: the clouds the network saw, for `cfg.verify_candidates`."""
     # Masked entries hold -1e12 (exp: exactly 0).
     score_mat = masked_exp(matching_scores, matching_scores > -INF / 2, 0.0)
     corr_mat = correspondence_matrix(score_mat, ref_knn_masks, src_knn_masks, cfg)
@@ -183,13 +224,11 @@ def local_to_global_registration(ref_knn_points: torch.Tensor, src_knn_points: t
     hypotheses = local_hypotheses(ref_corr, src_corr, corr_scores, patch, len(corr_mat),
                                   cfg.correspondence_threshold)
     if len(hypotheses) > 0:
-        best = hypotheses[inlier_counts(ver_ref, ver_src, hypotheses, cfg.acceptance_radius).argmax()]
-        cur_scores = inlier_scores(ver_ref, ver_src, ver_scores, best, cfg.acceptance_radius)
+        start = hypotheses[inlier_counts(ver_ref, ver_src, hypotheses, cfg.acceptance_radius).argmax()]
     else:  # degenerate: start from all correspondences
-        transform = weighted_procrustes(ver_src, ver_ref, ver_scores)
-        cur_scores = inlier_scores(ver_ref, ver_src, ver_scores, transform, cfg.acceptance_radius)
-    transform = weighted_procrustes(ver_src, ver_ref, cur_scores)
-    for _ in range(cfg.num_refinement_steps - 1):
-        cur_scores = inlier_scores(ver_ref, ver_src, ver_scores, transform, cfg.acceptance_radius)
-        transform = weighted_procrustes(ver_src, ver_ref, cur_scores)
+        start = weighted_procrustes(ver_src, ver_ref, ver_scores)
+    transform = refine_transforms(ver_ref, ver_src, ver_scores, start, cfg)
+    if cfg.verify_candidates and len(hypotheses) > 0 and ref_cloud is not None and src_cloud is not None:
+        transform = verified_transform(transform, hypotheses, ver_ref, ver_src, ver_scores,
+                                       ref_cloud, src_cloud, cfg)
     return ref_corr, src_corr, corr_scores, transform

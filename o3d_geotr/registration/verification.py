@@ -1,0 +1,82 @@
+"""Geometric verification of LGR's choice on the clouds themselves (off in the paper's
+configurations; `LGRConfig.verify_candidates`).
+
+LGR keeps the hypothesis that most point correspondences agree with. Where few matches are
+right and many lie on floors and walls, an alignment that slides one plane along another can
+gather more of them than the right one, which instead puts more of the source onto the
+target. So the local hypotheses that put most sampled source points into the target's
+occupied cells (a coarse grid: cheap for every hypothesis) are refined as LGR refines its own,
+and among them and LGR's answer the one whose sampled source points lie within
+`verify_radius` of a target point most often wins, LGR's answer on ties. A candidate must
+keep at least `verify_support` of the correspondences that LGR's answer keeps: at low
+overlap a wrong alignment can cover more of the target than the right one, and the matches
+say so.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from scipy.spatial import cKDTree
+
+from .procrustes import apply_transform
+
+
+def even_sample(points: torch.Tensor, count: int) -> torch.Tensor:
+    """At most `count` rows of `points`, evenly spaced over its order (deterministic)."""
+    if len(points) <= count:
+        return points
+    return points[torch.linspace(0, len(points) - 1, count, device=points.device).long()]
+
+
+class OccupancyGrid:
+    """The cells of side `cell` that hold a target point, grown by `dilation` cells in every
+    direction: a point counts as on the target if it falls into one of them."""
+
+    def __init__(self, points: torch.Tensor, cell: float, dilation: int):
+        self.cell = cell
+        self.origin = points.min(0).values - (dilation + 1) * cell
+        index = torch.floor((points - self.origin) / cell).long()
+        self.shape = index.max(0).values + dilation + 2
+        grid = torch.zeros(tuple(self.shape.tolist()), device=points.device)
+        grid[index[:, 0], index[:, 1], index[:, 2]] = 1.0
+        if dilation:
+            grid = F.max_pool3d(grid[None, None], 2 * dilation + 1, stride=1, padding=dilation)[0, 0]
+        self.occupied = grid.reshape(-1) > 0
+
+    def shares(self, points: torch.Tensor, transforms: torch.Tensor) -> torch.Tensor:
+        """(H,) share of `points` (N, 3) that each of `transforms` (H, 4, 4) moves into an
+        occupied cell."""
+        index = torch.floor((apply_transform(points, transforms) - self.origin) / self.cell).long()
+        inside = ((index >= 0) & (index < self.shape)).all(dim=-1)
+        index = torch.minimum(index.clamp(min=0), self.shape - 1)
+        flat = (index[..., 0] * self.shape[1] + index[..., 1]) * self.shape[2] + index[..., 2]
+        return (self.occupied[flat] & inside).float().mean(dim=1)
+
+
+def near_shares(target: torch.Tensor, points: torch.Tensor, transforms: torch.Tensor,
+                radius: float) -> np.ndarray:
+    """(H,) share of `points` that each of `transforms` moves within `radius` of a target point."""
+    moved = apply_transform(points, transforms).reshape(-1, 3).double().cpu().numpy()
+    distances, _ = cKDTree(target.double().cpu().numpy()).query(moved, distance_upper_bound=radius)
+    return (distances < radius).reshape(len(transforms), -1).mean(axis=1)
+
+
+def overlap_candidates(hypotheses: torch.Tensor, ref_cloud: torch.Tensor, sample: torch.Tensor,
+                       cfg) -> torch.Tensor:
+    """Indices of the `cfg.verify_candidates` hypotheses (H, 4, 4) that move most of the
+    source `sample` into the target's occupied cells (earlier hypotheses first on ties)."""
+    grid = OccupancyGrid(ref_cloud, cfg.verify_cell, cfg.verify_dilation)
+    shares = grid.shares(sample, hypotheses).cpu().numpy()
+    order = np.argsort(-shares, kind="stable")[:cfg.verify_candidates]
+    return torch.from_numpy(order.copy()).to(hypotheses.device)
+
+
+def verified_choice(candidates: torch.Tensor, support: torch.Tensor, ref_cloud: torch.Tensor,
+                    sample: torch.Tensor, cfg) -> int:
+    """Index of the candidate (LGR's answer first) that puts most of the source `sample`
+    within `cfg.verify_radius` of the target, among those whose correspondence `support`
+    is at least `cfg.verify_support` times the first's; the first on ties."""
+    shares = near_shares(ref_cloud, sample, candidates, cfg.verify_radius)
+    allowed = support.cpu().numpy() >= cfg.verify_support * float(support[0])
+    return int(np.argmax(np.where(allowed, shares, -1.0)))
