@@ -63,6 +63,16 @@ def test_occupancy_shares_equal_the_cell_neighbourhoods_counted_one_by_one():
         np.testing.assert_allclose(grid.shares(points, transforms).numpy(), expected, atol=1e-6)
 
 
+def test_occupancy_grid_of_a_wide_target_stays_bounded():
+    """A target 2 x 1.5 x 1.25 km at 10 cm cells would need ~4 x 10^12 cells; the cells grow
+    instead, and a point on the target still counts."""
+    from o3d_geotr.registration import verification
+    target = _room(5, 300) * 500.0
+    grid = OccupancyGrid(target, 0.1, 1)
+    assert grid.occupied.numel() <= verification.MAX_GRID_CELLS and grid.cell > 1.0
+    assert float(grid.shares(target[:50], torch.eye(4)[None])[0]) == 1.0
+
+
 def test_near_shares_count_points_within_the_radius():
     target, points = _room(2, 500), _room(3, 200)
     transforms = _transforms(5, 2, 3.0, 0.05)

@@ -14,12 +14,17 @@ say so.
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
 import torch
 import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
 from .procrustes import apply_transform
+
+if TYPE_CHECKING:
+    from .lgr import LGRConfig
 
 
 def even_sample(points: torch.Tensor, count: int) -> torch.Tensor:
@@ -29,11 +34,19 @@ def even_sample(points: torch.Tensor, count: int) -> torch.Tensor:
     return points[torch.linspace(0, len(points) - 1, count, device=points.device).long()]
 
 
+#: Cells of an occupancy grid at most (64 MB of float32): a wider target gets coarser cells.
+MAX_GRID_CELLS = 2 ** 24
+
+
 class OccupancyGrid:
     """The cells of side `cell` that hold a target point, grown by `dilation` cells in every
-    direction: a point counts as on the target if it falls into one of them."""
+    direction: a point counts as on the target if it falls into one of them. The cell side
+    doubles until the target's box fits in MAX_GRID_CELLS cells."""
 
     def __init__(self, points: torch.Tensor, cell: float, dilation: int):
+        extent = (points.max(0).values - points.min(0).values).double()
+        while float(torch.prod(extent / cell + 2 * dilation + 3)) > MAX_GRID_CELLS:
+            cell *= 2.0
         self.cell = cell
         self.origin = points.min(0).values - (dilation + 1) * cell
         index = torch.floor((points - self.origin) / cell).long()
@@ -63,7 +76,7 @@ def near_shares(target: torch.Tensor, points: torch.Tensor, transforms: torch.Te
 
 
 def overlap_candidates(hypotheses: torch.Tensor, ref_cloud: torch.Tensor, sample: torch.Tensor,
-                       cfg) -> torch.Tensor:
+                       cfg: LGRConfig) -> torch.Tensor:
     """Indices of the `cfg.verify_candidates` hypotheses (H, 4, 4) that move most of the
     source `sample` into the target's occupied cells (earlier hypotheses first on ties)."""
     grid = OccupancyGrid(ref_cloud, cfg.verify_cell, cfg.verify_dilation)
@@ -73,7 +86,7 @@ def overlap_candidates(hypotheses: torch.Tensor, ref_cloud: torch.Tensor, sample
 
 
 def verified_choice(candidates: torch.Tensor, support: torch.Tensor, ref_cloud: torch.Tensor,
-                    sample: torch.Tensor, cfg) -> int:
+                    sample: torch.Tensor, cfg: LGRConfig) -> int:
     """Index of the candidate (LGR's answer first) that puts most of the source `sample`
     within `cfg.verify_radius` of the target, among those whose correspondence `support`
     is at least `cfg.verify_support` times the first's; the first on ties."""
