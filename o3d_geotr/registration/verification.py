@@ -44,11 +44,12 @@ class OccupancyGrid:
     doubles until the target's box fits in MAX_GRID_CELLS cells."""
 
     def __init__(self, points: torch.Tensor, cell: float, dilation: int):
-        extent = (points.max(0).values - points.min(0).values).double()
+        lowest = points.min(0).values
+        extent = (points.max(0).values - lowest).double()
         while float(torch.prod(extent / cell + 2 * dilation + 3)) > MAX_GRID_CELLS:
             cell *= 2.0
         self.cell = cell
-        self.origin = points.min(0).values - (dilation + 1) * cell
+        self.origin = lowest - (dilation + 1) * cell
         index = torch.floor((points - self.origin) / cell).long()
         self.shape = index.max(0).values + dilation + 2
         grid = torch.zeros(tuple(self.shape.tolist()), device=points.device)
