@@ -28,8 +28,8 @@ from o3d_geotr import load_model
 from o3d_geotr.config import get_config
 from pipelines.training.augmentation import AugmentConfig, augment_pair
 from pipelines.training.averaging import WeightAverage
-from pipelines.training.datasets import (PairDataset, PairRecord, fragment_folder_pairs, predator_pairs,
-                                         read_points, select_overlap, split_scenes)
+from pipelines.training.datasets import (PairDataset, PairRecord, fragment_folder_pairs, open_pairs,
+                                         predator_pairs, read_points, select_overlap, split_scenes)
 from pipelines.training.losses import (LossConfig, coarse_matching_loss, point_matching_labels,
                                        point_matching_loss)
 from pipelines.training.run_config import TrainConfig, resolve_config
@@ -417,6 +417,32 @@ def test_cli_trains_validates_and_resumes(synth_data, tmp_path):
     overlap_log.write_text("\n".join(["0,1,0.0500"] + lines[1:]) + "\n")   # pair 0-1 leaves the band
     changed = CliRunner().invoke(main, ["train", "--out", str(run), "--resume", "--steps", "4"])
     assert changed.exit_code == 2 and "changed since the run started" in changed.output
+
+
+def test_cli_validates_on_pair_folders(synth_data, tmp_path):
+    """--val-data takes the real-validation layout (source.npy, target.npy, gt.txt per pair):
+    the run validates on those pairs, with their gt as given."""
+    pairs = tmp_path / "pairs"
+    for record in fragment_folder_pairs(synth_data)[:2]:
+        folder = pairs / record.name.replace("/", "_")
+        folder.mkdir(parents=True)
+        np.save(folder / "source.npy", read_points(record.src_path))
+        np.save(folder / "target.npy", read_points(record.ref_path))
+        np.savetxt(folder / "gt.txt", record.transform)
+    records = open_pairs(pairs)
+    assert [r.scene for r in records] == sorted(p.name for p in pairs.iterdir())
+    original = fragment_folder_pairs(synth_data)[0]
+    np.testing.assert_allclose(records[0].transform, original.transform, atol=1e-12)
+    assert np.array_equal(read_points(records[0].ref_path), read_points(original.ref_path))
+    run = tmp_path / "run"
+    result = CliRunner().invoke(main, [
+        "train", "--config", "3dmatch-lite", "--data", str(synth_data), "--val-data", str(pairs),
+        "--out", str(run), "--steps", "1", "--val-every", "1", "--val-pairs", "2",
+        "--point-limit", "2500", "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert "validation on 2 pairs" in result.output
+    saved = json.loads((run / "config.json").read_text())
+    assert saved["data"]["val_scenes_held_out"] == [r.scene for r in records]
 
 
 @pytest.mark.parametrize("args,message", [

@@ -47,6 +47,15 @@ class GroundTruthPair:
     transformation: np.ndarray
 
 
+def real_pair_folders(folder: Path) -> list[Path]:
+    """The pair sub-folders (with gt.txt) of a folder laid out as
+    ../shared/data/real_validation, sorted; empty where it has none."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.iterdir() if (p / "gt.txt").is_file())
+
+
 def read_real_pairs(folder: Path) -> list[GroundTruthPair]:
     """The pairs of a folder laid out as ../shared/data/real_validation: one sub-folder per
     pair with source.npy, target.npy, gt.txt (source -> target) and meta.json (its band)."""
@@ -55,7 +64,7 @@ def read_real_pairs(folder: Path) -> list[GroundTruthPair]:
         raise ValueError(f"{folder} is not a folder of real pairs (expected sub-folders with "
                          "source.npy, target.npy, gt.txt, meta.json)")
     pairs = []
-    for pair_dir in sorted(p for p in folder.iterdir() if (p / "gt.txt").is_file()):
+    for pair_dir in real_pair_folders(folder):
         meta = json.loads((pair_dir / "meta.json").read_text())
         pairs.append(GroundTruthPair(pair_dir.name, meta["benchmark"],
                                      np.load(pair_dir / "source.npy"),

@@ -71,7 +71,9 @@ def _path(value: Path | None) -> str | None:
 @click.option("--fragments", type=click.Path(path_type=Path), default=None,
               help="Folder with <scene>/cloud_bin_*.ply when kept apart from gt.log.")
 @click.option("--val-data", type=click.Path(path_type=Path), default=None,
-              help="Held-out validation data (default: the last --val-scenes scenes of --data).")
+              help="Held-out validation data (default: the last --val-scenes scenes of --data): "
+                   "a layout of --data, or pair folders (source.npy, target.npy, gt.txt) such as "
+                   "../shared/data/real_validation, to follow real-scan figures during the run.")
 @click.option("--val-metadata", type=click.Path(path_type=Path), default=None)
 @click.option("--val-scenes", type=int, default=1, show_default=True,
               help="Scenes of --data held out for validation (0: no validation).")

@@ -6,6 +6,9 @@
 - The reference's PREDATOR layout: `ROOT/<split>/<scene>/cloud_bin_<i>.pth` (numpy arrays
   saved with torch.save) + a metadata .pkl (list of dicts: overlap, pcd0, pcd1, rotation,
   translation, scene_name, ...). rotation / translation map pcd1 (src) into pcd0 (ref).
+- Pair folders as ../shared/data/real_validation: `ROOT/<pair>/` with source.npy, target.npy
+  and gt.txt (source -> target): ref = target, src = source. Real validation pairs in this
+  layout are for `--val-data` (a run's validation), never for training.
 
 Every pair carries `transform` mapping src onto ref, like `GeoTransformer`'s gt.
 """
@@ -22,6 +25,7 @@ import torch
 from numpy._core.multiarray import _reconstruct
 
 from pipelines.evaluation.pairs import discover_scenes, fragment_path, scene_name
+from pipelines.evaluation.stage_metrics import real_pair_folders
 from pipelines.io_formats import read_gt_log, read_overlap_log
 from pipelines.reconstruction.inputs import read_fragment
 
@@ -70,6 +74,14 @@ def fragment_folder_pairs(root: str | os.PathLike, fragments_root: str | os.Path
                                       fragment_path(folder, j, fragments), matrix,
                                       overlaps.get((i, j), math.nan)))
     return records
+
+
+def pair_folder_pairs(root: str | os.PathLike) -> list[PairRecord]:
+    """Pairs of a folder of pair folders (source.npy, target.npy, gt.txt source -> target);
+    each pair folder is its own scene, of unknown overlap."""
+    return [PairRecord(folder.name, folder / "target.npy", folder / "source.npy",
+                       np.loadtxt(folder / "gt.txt").reshape(4, 4), math.nan)
+            for folder in real_pair_folders(Path(root))]
 
 
 def predator_pairs(root: str | os.PathLike, metadata: str | os.PathLike) -> list[PairRecord]:
@@ -183,10 +195,13 @@ class PairDataset:
 
 def open_pairs(data: str | os.PathLike, metadata: str | os.PathLike | None = None,
                fragments_root: str | os.PathLike | None = None) -> list[PairRecord]:
-    """Pairs of a data folder: PREDATOR layout when a metadata .pkl is given, else the
-    3DMatch fragment layout (real or synthetic)."""
+    """Pairs of a data folder: PREDATOR layout when a metadata .pkl is given, pair folders
+    (source.npy, target.npy, gt.txt) where it has them, else the 3DMatch fragment layout
+    (real or synthetic)."""
     if not Path(data).is_dir():
         raise ValueError(f"data folder not found: {data}")
     if metadata is not None:
         return predator_pairs(data, metadata)
+    if real_pair_folders(Path(data)):
+        return pair_folder_pairs(data)
     return fragment_folder_pairs(data, fragments_root)
