@@ -26,7 +26,7 @@ from .inputs import (NetworkClouds, as_points, budget_notice, check_not_empty, d
                      extent, fit_budgets, scale_notice, warn_if_wrong_units)
 from .model import GeoTransformer
 from .ops.pyramid import calibrate_neighbor_limits
-from .registration.orientations import apply_motion, motions_about_centroid, pooled_inlier_counts
+from .registration.orientations import apply_motion, motions_about_centroid, overlap_shares
 from .registration.procrustes import weighted_procrustes
 from .registration.ransac import ransac_correspondences
 from .threads import AUTO, call_threads, check_threads, thread_limit
@@ -221,9 +221,10 @@ class GeoTransformerRegistration:
         them the network sees a seeded sample of the points, and the pair at a coarser voxel;
         a warning says what was applied.
         orientations: network passes over rotated copies of the source (the identity first,
-        then seeded random rotations about its centroid); the pass whose estimate most of the
-        pooled correspondences agree with wins (`registration.orientations`). None: the
-        model's setting (`orientations` in its config; 1 is the paper's single pass).
+        then seeded random rotations about its centroid); the pass whose estimate puts most of
+        the source within one voxel of the target wins (`registration.orientations`), and the
+        passes stop at an estimate that puts the model's `orientation_stop` share there. None:
+        the model's setting (`orientations` in its config; 1 is the paper's single pass).
         progress: called with a short line as each stage starts (the command line shows them)."""
         if estimation not in ESTIMATIONS:
             raise ValueError(f"estimation must be one of {', '.join(ESTIMATIONS)}, got {estimation!r}")
@@ -247,11 +248,16 @@ class GeoTransformerRegistration:
         inputs = self._inputs(source, target, voxel_size, scale, max_points, max_superpoints, seed)
         src_points, ref_points = inputs.fit.points
         timings["inputs"] += time.perf_counter() - t0
-        passes = []
+        passes, shares = [], []
         for i, motion in enumerate(motions_about_centroid(src_points, orientations - 1, seed)):
             progress(f"network pass {i + 1}/{orientations}: {len(src_points)} + {len(ref_points)} points")
             passes.append(self._network_pass(src_points, ref_points, motion, timings))
-        best = passes[0] if len(passes) == 1 else _best_pass(passes, self.cfg.matching_radius)
+            if orientations > 1:
+                shares.append(float(overlap_shares([passes[-1].transformation], src_points, ref_points,
+                                                   self.cfg.voxel_size, self.cfg.lgr.verify_points)[0]))
+                if 0 < self.cfg.orientation_stop <= shares[-1]:
+                    break
+        best = passes[int(np.argmax(shares))] if shares else passes[0]
         factor = inputs.to_network
         src_pts, ref_pts, scores = best.source_points / factor, best.target_points / factor, best.scores
         transform = best.transformation
@@ -327,15 +333,6 @@ class GeoTransformerRegistration:
         """`RegistrationResult` (source -> target) evaluated on the caller's clouds."""
         return self.register_with_details(source, target, voxel_size, max_correspondence_distance,
                                           **kwargs)[0]
-
-
-def _best_pass(passes: list[_Pass], radius: float) -> _Pass:
-    """The pass whose transform maps most of all passes' correspondences within `radius`
-    (the first on ties, so the unrotated pass wins when passes agree)."""
-    source = np.concatenate([p.source_points for p in passes])
-    target = np.concatenate([p.target_points for p in passes])
-    counts = pooled_inlier_counts([p.transformation for p in passes], source, target, radius)
-    return passes[int(np.argmax(counts))]
 
 
 def _nearest_rows(cloud: _Cloud, points: np.ndarray) -> np.ndarray:

@@ -47,6 +47,9 @@ class GeoTransformerConfig:
     lgr: LGRConfig = field(default_factory=LGRConfig)
     # Inference: network passes over rotated copies of the source (registration.orientations).
     orientations: int = 1           # 1: the paper's single pass
+    # Passes stop once an answer puts this share of the source within one voxel of the
+    # target (0: every pass runs).
+    orientation_stop: float = 0.0
     # Inference budgets per cloud (`inputs.fit_budgets`): beyond max_points the network sees a
     # seeded sample; beyond max_superpoints (its coarsest level: attention is quadratic in
     # them) it sees the pair at a coarser voxel. None: no limit.

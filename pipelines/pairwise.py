@@ -189,8 +189,9 @@ class BudgetType(click.ParamType):
 @click.option("--scale", type=float, default=None, help="Factor to metres, e.g. 0.001 for millimetres.")
 @click.option("--seed", type=int, default=0, show_default=True)
 @click.option("--orientations", type=click.IntRange(min=1), default=None,
-              help="GeoTransformer passes over rotated copies of the source, the best kept "
-                   "(default: the model's setting; 1: one pass, fastest).")
+              help="GeoTransformer passes at most over rotated copies of the source, the best "
+                   "kept; they stop at an answer the model's orientation_stop accepts (default: "
+                   "the model's setting; 1: one pass, fastest).")
 @click.option("--max-points", type=BudgetType(), default="auto", show_default=True,
               help="GeoTransformer: points per cloud the network sees (a seeded sample beyond; "
                    "'auto': the model's budget, 'none': no limit).")

@@ -13,6 +13,7 @@ from scipy.spatial.transform import Rotation
 import o3d_geotr
 from cli import main
 from o3d_geotr.registration.orientations import motions_about_centroid
+from o3d_geotr.registration.verification import even_sample
 
 reg = o3d.pipelines.registration
 
@@ -131,22 +132,37 @@ def test_other_estimations_on_the_same_correspondences(golden_model, moved_pair,
         assert np.linalg.norm(corr.transformation[:3, 3] - motion[:3, 3]) < 0.1
 
 
-def test_orientation_ensemble_keeps_the_pass_most_correspondences_agree_with(golden_model, moved_pair):
+def _singles(model, source, target, motions):
+    """One pass on each rotated copy of the source, estimates mapped back to the source."""
+    singles = [model.match(apply(motion, source), target, voxel_size=None, max_points=None,
+                           orientations=1) for motion in motions]
+    return singles, [single.transformation @ motion for single, motion in zip(singles, motions)]
+
+
+def _brute_force_share(transform: np.ndarray, source: np.ndarray, target: np.ndarray,
+                       radius: float, count: int) -> float:
+    """Share of the evenly spread source sample within `radius` of a target point, from all
+    pairwise distances."""
+    sample = even_sample(torch.from_numpy(source), count).double().numpy()
+    moved = apply(transform, sample)
+    distances = np.linalg.norm(moved[:, None, :] - target[None, :, :], axis=2).min(axis=1)
+    return float(np.mean(distances < radius))
+
+
+def test_orientation_ensemble_keeps_the_pass_that_puts_most_of_the_source_on_the_target(
+        golden_model, moved_pair):
     """orientations=3 equals the straightforward path: three single passes on rotated copies
-    of the source, estimates mapped back, the one most pooled correspondences fit wins."""
+    of the source, estimates mapped back, the one that puts most of the source within one
+    voxel of the target wins."""
     source, target, _ = moved_pair
     source = source.astype(np.float32)
     ensemble = golden_model.match(source, target, voxel_size=None, max_points=None,
                                   orientations=3, seed=4)
     motions = motions_about_centroid(source, 2, seed=4)
-    singles = [golden_model.match(apply(motion, source), target, voxel_size=None, max_points=None,
-                                  orientations=1) for motion in motions]
-    estimates = [single.transformation @ motion for single, motion in zip(singles, motions)]
-    pooled_source = np.concatenate([apply(np.linalg.inv(m), s.source_points) for s, m in zip(singles, motions)])
-    pooled_target = np.concatenate([s.target_points for s in singles])
-    fits = [np.sum(np.linalg.norm(apply(t, pooled_source) - pooled_target, axis=1)
-                   < golden_model.cfg.matching_radius) for t in estimates]
-    best = int(np.argmax(fits))
+    singles, estimates = _singles(golden_model, source, target, motions)
+    shares = [_brute_force_share(t, source, target, golden_model.cfg.voxel_size,
+                                 golden_model.cfg.lgr.verify_points) for t in estimates]
+    best = int(np.argmax(shares))
     np.testing.assert_allclose(ensemble.transformation, estimates[best], atol=1e-9)
     np.testing.assert_allclose(ensemble.source_points,
                                apply(np.linalg.inv(motions[best]), singles[best].source_points), atol=1e-9)
@@ -156,6 +172,29 @@ def test_orientation_ensemble_keeps_the_pass_most_correspondences_agree_with(gol
     for bad in (0, 2.5, "3"):
         with pytest.raises(ValueError, match="orientations must be a whole number"):
             golden_model.match(source, target, orientations=bad)
+
+
+def test_orientation_passes_stop_at_an_answer_that_puts_enough_source_on_the_target(
+        golden_model, moved_pair, monkeypatch):
+    """With `orientation_stop` the passes stop at the first answer that puts that share of
+    the source within one voxel of the target: below the first pass's share, one pass runs
+    and its answer is the one-pass answer; above every pass's, all run as without it."""
+    source, target, _ = moved_pair
+    source = source.astype(np.float32)
+    motions = motions_about_centroid(source, 2, seed=4)
+    _, estimates = _singles(golden_model, source, target, motions)
+    first = _brute_force_share(estimates[0], source, target, golden_model.cfg.voxel_size,
+                               golden_model.cfg.lgr.verify_points)
+    assert first > 0.1
+    full = golden_model.match(source, target, voxel_size=None, max_points=None, orientations=3, seed=4)
+    for stop, passes in ((first / 2, 1), (1.01, 3)):
+        monkeypatch.setattr(golden_model, "cfg", golden_model.cfg.replace(orientation_stop=stop))
+        lines = []
+        corr = golden_model.match(source, target, voxel_size=None, max_points=None,
+                                  orientations=3, seed=4, progress=lines.append)
+        assert sum(line.startswith("network pass") for line in lines) == passes
+        expected = estimates[0] if passes == 1 else full.transformation
+        np.testing.assert_allclose(corr.transformation, expected, atol=1e-9)
 
 
 def test_information_matrix_follows_open3d(result, moved_pair):

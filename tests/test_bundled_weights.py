@@ -45,7 +45,7 @@ def test_bundled_model_registers_the_real_demo_pair_deterministically():
 def test_bundled_model_registers_the_real_demo_pair_in_most_orientations():
     """The backbone is not rotation invariant: for sources in arbitrary orientations the
     orientation ensemble (`orientations=3`) must register the real pair under most random
-    rotations of its source (6 of 8 here; one pass, the default, 3 of 8: MODEL_CARD.md)."""
+    rotations of its source (7 of 8 here; one pass, the default, 5 of 8: MODEL_CARD.md)."""
     src, ref, gt, info = _demo_pair()
     model = o3d_geotr.load_model()
     errors = rotated_pair_errors(

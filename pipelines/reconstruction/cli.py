@@ -37,9 +37,10 @@ def metres_or_auto(value: str) -> float | str:
                    "default geotransformer].")
 @click.option("--weights", help="GeoTransformer weights [config: geotransformer_weights].")
 @click.option("--orientations", type=click.IntRange(min=1),
-              help="GeoTransformer network passes per pair over rotated copies of the source "
-                   "[geotransformer_orientations; default 1; e.g. 3 for fragments in "
-                   "arbitrary frames, 3x the time].")
+              help="GeoTransformer network passes per pair at most, over rotated copies of "
+                   "the source [geotransformer_orientations; default 1; e.g. 3 for fragments in "
+                   "arbitrary frames: the bundled weights stop at an answer that puts 30 % of "
+                   "the source on the target].")
 @click.option("--voxel-size", type=float, help="Registration voxel, metres [voxel_size].")
 @click.option("--n-frames-per-fragment", type=int, help="[n_frames_per_fragment]")
 @click.option("--depth-scale", type=float, help="Depth units per metre [depth_scale].")

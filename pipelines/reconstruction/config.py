@@ -135,8 +135,9 @@ class RegistrationSettings(_Section):
     global_registration: str = setting("geotransformer", BACKENDS, ("registration",))
     # "" -> the package's default model
     geotransformer_weights: str = setting("", "path", ("registration",), open3d=False)
-    # GeoTransformer network passes per pair over rotated copies of the source (1: the
-    # paper's single pass; more for fragments in arbitrary frames, at that many times the cost)
+    # GeoTransformer network passes per pair at most, over rotated copies of the source (1:
+    # the paper's single pass; more for fragments in arbitrary frames; the model's
+    # orientation_stop ends them at an answer that puts enough of the source on the target)
     geotransformer_orientations: int = setting(1, "positive_int", ("registration",), open3d=False)
     # the weak-edge rule (registration.py); Open3D's fixed 0.3
     min_overlap_ratio: float = setting(0.3, "unit", ("registration", "refinement"), open3d=False)

@@ -22,7 +22,8 @@ PROVENANCE_KEYS = ("step", "training")
 #: Model config keys that only change inference (no weight depends on them): settings tuned
 #: on validation data after training may override them at export.
 INFERENCE_KEYS = ("num_correspondences", "dual_normalization", "num_sinkhorn_iterations",
-                  "orientations", "max_points", "max_superpoints", "training_extent_m")
+                  "orientations", "orientation_stop", "max_points", "max_superpoints",
+                  "training_extent_m")
 
 
 def inference_weights(checkpoint: dict) -> dict:
