@@ -54,7 +54,7 @@ class Correspondences:
     scores: np.ndarray                 # (C,) matching confidence
     transformation: np.ndarray         # (4, 4) source -> target, from the chosen estimation
     timings: dict = field(default_factory=dict)   # seconds per step
-    counts: dict = field(default_factory=dict)    # points / superpoints seen by the network
+    counts: dict = field(default_factory=dict)    # points / superpoints seen, network passes run
     network_voxel_size: float | None = None       # caller units; None: points as given
     threads: int | None = None                    # torch threads the call ran with
     clouds: tuple[_Cloud, _Cloud] | None = field(default=None, repr=False, compare=False)
@@ -267,7 +267,8 @@ class GeoTransformerRegistration:
             progress(f"estimation: {estimation}")
             transform = _estimate(src_pts, ref_pts, scores, estimation, self.cfg.lgr.acceptance_radius / factor, seed)
         timings["estimation"] = time.perf_counter() - t0
-        return Correspondences(src_pts, ref_pts, scores, transform, timings, best.counts,
+        return Correspondences(src_pts, ref_pts, scores, transform, timings,
+                               {**best.counts, "passes": len(passes)},
                                inputs.voxel_size, torch.get_num_threads(),
                                (inputs.source, inputs.target))
 

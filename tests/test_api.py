@@ -193,6 +193,7 @@ def test_orientation_passes_stop_at_an_answer_that_puts_enough_source_on_the_tar
         corr = golden_model.match(source, target, voxel_size=None, max_points=None,
                                   orientations=3, seed=4, progress=lines.append)
         assert sum(line.startswith("network pass") for line in lines) == passes
+        assert corr.counts["passes"] == passes
         expected = estimates[0] if passes == 1 else full.transformation
         np.testing.assert_allclose(corr.transformation, expected, atol=1e-9)
 
