@@ -2,12 +2,26 @@
 
     import o3d_geotr
     result = o3d_geotr.registration_geotransformer(source, target)   # RegistrationResult
+
+The registration API (`o3d_geotr.api`, which needs Open3D) loads when one of its names is
+first used, so the model and its training also import where Open3D is not installed (an
+accelerator image).
 """
-from .api import (Correspondences, GeoTransformerRegistration, evaluate, get_information_matrix,
-                  load_model, registration_geotransformer)
 from .config import CONFIGS, GeoTransformerConfig, get_config
 
-__all__ = ["CONFIGS", "Correspondences", "GeoTransformerConfig", "GeoTransformerRegistration",
-           "evaluate", "get_config", "get_information_matrix", "load_model",
-           "registration_geotransformer"]
+_API_NAMES = ("Correspondences", "GeoTransformerRegistration", "evaluate", "get_information_matrix",
+              "load_model", "registration_geotransformer")
+
+__all__ = ["CONFIGS", "GeoTransformerConfig", "get_config", *_API_NAMES]
 __version__ = "0.1.0"
+
+
+def __getattr__(name: str):
+    if name in _API_NAMES:
+        from . import api
+        return getattr(api, name)
+    raise AttributeError(f"module 'o3d_geotr' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_API_NAMES))

@@ -115,6 +115,32 @@ def test_own_neighbour_tables_differ_only_at_exact_ties(golden_vectors):
                 assert np.allclose(d, cut, rtol=1e-6), f"{kind}_{i} row {row} differs beyond a tie"
 
 
+def test_pyramid_without_open3d_differs_only_at_exact_ties(golden_vectors, monkeypatch):
+    """Where Open3D is not installed (an accelerator image) the neighbour searches run on
+    scipy's KD-tree: the same points, and the same neighbour tables up to the order of
+    neighbours at exactly the same float32 distance."""
+    from o3d_geotr.ops import pyramid as pyramid_module
+    g = golden_vectors("crop")
+    with_open3d = input_pyramid(g)
+    monkeypatch.setattr(pyramid_module, "o3d", None)
+    without = input_pyramid(g)
+    for i in range(STAGES):
+        np.testing.assert_array_equal(without.points[i], with_open3d.points[i])
+    tables = [("neighbors", i, i, i) for i in range(STAGES)] + \
+        [("subsampling", i, i + 1, i) for i in range(STAGES - 1)] + \
+        [("upsampling", i, i, i + 1) for i in range(STAGES - 1)]
+    for kind, i, q_stage, s_stage in tables:
+        ours, theirs = getattr(without, kind)[i], getattr(with_open3d, kind)[i]
+        assert ours.shape == theirs.shape, kind
+        queries, supports = with_open3d.points[q_stage], with_open3d.points[s_stage]
+        pad = len(supports)
+        np.testing.assert_array_equal(ours < pad, theirs < pad)
+        rows, slots = np.nonzero(ours != theirs)
+        ours_d = np.sum((supports[ours[rows, slots]] - queries[rows]) ** 2, axis=1, dtype=np.float32)
+        theirs_d = np.sum((supports[theirs[rows, slots]] - queries[rows]) ** 2, axis=1, dtype=np.float32)
+        np.testing.assert_allclose(ours_d, theirs_d, rtol=1e-6, err_msg=f"{kind}_{i} beyond a tie")
+
+
 @pytest.mark.parametrize("name", PAIRS)
 def test_backbone_transformer_and_fine_features(outputs, golden_vectors, name):
     g, out = golden_vectors(name), outputs(name)

@@ -14,7 +14,10 @@ import os
 import pickle
 import shutil
 import signal
+import subprocess
+import sys
 import threading
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -443,6 +446,36 @@ def test_cli_validates_on_pair_folders(synth_data, tmp_path):
     assert "validation on 2 pairs" in result.output
     saved = json.loads((run / "config.json").read_text())
     assert saved["data"]["val_scenes_held_out"] == [r.scene for r in records]
+
+
+def test_training_runs_where_open3d_is_not_installed(synth_data, tmp_path):
+    """An accelerator image has torch but not Open3D: `python -m pipelines.training.cli`
+    trains on fragments carried as .npy (cloud_bin_<i>.npy + gt.log) and validates on pair
+    folders, with Open3D unimportable."""
+    data = tmp_path / "npy"
+    for fragments in sorted(synth_data.glob("*/fragments")):
+        folder = data / fragments.parent.name
+        folder.mkdir(parents=True)
+        for cloud in fragments.glob("cloud_bin_*.ply"):
+            np.save(folder / f"{cloud.stem}.npy", read_points(cloud).astype(np.float32))
+        for log in ("gt.log", "gt_overlap.log"):
+            shutil.copy(fragments / log, folder / log)
+    pairs = tmp_path / "pairs"
+    record = fragment_folder_pairs(synth_data)[0]
+    (pairs / "one").mkdir(parents=True)
+    np.save(pairs / "one" / "source.npy", read_points(record.src_path))
+    np.save(pairs / "one" / "target.npy", read_points(record.ref_path))
+    np.savetxt(pairs / "one" / "gt.txt", record.transform)
+    code = ("import runpy, sys; sys.modules['open3d'] = None; "
+            "sys.argv = ['train'] + sys.argv[1:]; "
+            "runpy.run_module('pipelines.training.cli', run_name='__main__')")
+    run = subprocess.run([sys.executable, "-c", code, "--config", "3dmatch-lite", "--data", str(data),
+                          "--val-data", str(pairs), "--out", str(tmp_path / "run"), "--steps", "1",
+                          "--val-every", "1", "--val-pairs", "1", "--point-limit", "2500", "--quiet"],
+                         capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "validation on 1 pairs" in run.stdout and "done at step 1" in run.stdout
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["data"]["train_pairs"] == 12
 
 
 @pytest.mark.parametrize("args,message", [

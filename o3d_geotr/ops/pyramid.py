@@ -10,7 +10,12 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
+from scipy.spatial import cKDTree
+
+try:
+    import open3d as o3d
+except ImportError:        # an accelerator image without Open3D: scipy's KD-tree searches
+    o3d = None
 
 
 def _split(points: np.ndarray, lengths: np.ndarray) -> list[np.ndarray]:
@@ -49,22 +54,31 @@ BOUNDARY_BAND = 1e-5
 
 class SupportIndex:
     """Open3D's KD-tree over one cloud (its hybrid search is about twice as fast as
-    scipy's cKDTree for these k-nearest-within-radius queries, and multithreaded)."""
+    scipy's cKDTree for these k-nearest-within-radius queries, and multithreaded); scipy's
+    cKDTree where Open3D is missing or `use_open3d` is False (the same neighbours)."""
 
-    def __init__(self, points: np.ndarray):
+    def __init__(self, points: np.ndarray, use_open3d: bool = True):
         self.points = points
         self.scale = float(np.abs(points).max()) if len(points) else 0.0
-        self._search = None
-        if len(points):
+        self._search = self._tree = None
+        if len(points) and use_open3d and o3d is not None:
             self._search = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(points))
             self._search.hybrid_index()   # CPU: a KD-tree; the radius comes per query
+        elif len(points):
+            self._tree = cKDTree(points)
 
     def search(self, queries: np.ndarray, radius: float, k: int) -> tuple[np.ndarray, np.ndarray]:
         """(M, k) indices of the k nearest points with d < radius (superset margin 1e-5),
         nearest first, len(points) for none; and their squared distances."""
-        if self._search is None or not len(queries):
+        if (self._search is None and self._tree is None) or not len(queries):
             return np.full((len(queries), k), len(self.points)), np.full((len(queries), k), np.inf)
         bound = float(radius) * (1 + 1e-5) + 1e-7
+        if self._tree is not None:
+            distances, found = self._tree.query(queries, k=k, distance_upper_bound=bound)
+            found, distances = found.reshape(len(queries), k), distances.reshape(len(queries), k)
+            missing = found >= len(self.points)
+            found[missing] = len(self.points)
+            return found.astype(np.int64), np.where(missing, np.inf, distances * distances)
         if k == 1:   # the plain nearest-neighbour search is ~4x faster than a hybrid one here
             found, d2 = self._search.knn_search(o3d.core.Tensor(queries), 1)
             found, d2 = found.numpy().astype(np.int64), d2.numpy()

@@ -27,10 +27,13 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from o3d_geotr.baselines import preprocess_fpfh
+from pipelines.dataset_layout import discover_scenes, fragment_path, scene_name
 from pipelines.io_formats import read_gt_info, read_gt_log
 from pipelines.reconstruction.backends import check_backend, geotransformer_model, register_global
 from pipelines.reconstruction.inputs import read_fragment
 from pipelines.reconstruction.config import ReconstructionConfig
+
+from .motion_errors import rotation_error_degrees, translation_error
 
 INLIER_DISTANCE = 0.1       # metres
 FMR_INLIER_RATIO = 0.05
@@ -69,21 +72,6 @@ def transformation_rmse(estimate: np.ndarray, ground_truth: np.ndarray,
         quaternion = -quaternion
     xi = np.concatenate([delta[:3, 3], quaternion[:3]])
     return float(np.sqrt(max(xi @ information @ xi / information[0, 0], 0.0)))
-
-
-def rotation_error_degrees(estimate: np.ndarray, ground_truth: np.ndarray) -> float:
-    """Angle of M = R_gt^T R_est in degrees: atan2(|vee(M - M^T)| / 2, (tr M - 1) / 2), the
-    arccos of the cosine alone without its loss near 0 (float32-rounded rotations, not
-    orthonormal to ~1e-7, measured up to 0.045 degrees against themselves)."""
-    relative = ground_truth[:3, :3].T @ estimate[:3, :3]
-    skew = relative - relative.T
-    sine = np.linalg.norm([skew[2, 1], skew[0, 2], skew[1, 0]]) / 2
-    return float(np.degrees(np.arctan2(sine, (np.trace(relative) - 1) / 2)))
-
-
-def translation_error(estimate: np.ndarray, ground_truth: np.ndarray) -> float:
-    """Distance between the translations, metres."""
-    return float(np.linalg.norm(estimate[:3, 3] - ground_truth[:3, 3]))
 
 
 def putative_correspondences(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
@@ -131,41 +119,6 @@ def inlier_ratio(source_points: np.ndarray, target_points: np.ndarray,
         return 0.0
     moved = source_points @ ground_truth[:3, :3].T + ground_truth[:3, 3]
     return float(np.mean(np.linalg.norm(moved - target_points, axis=1) < INLIER_DISTANCE))
-
-
-def discover_scenes(dataset: str | Path) -> list[Path]:
-    """Folders holding gt.log: DATASET, DATASET/<scene> or DATASET/<scene>/fragments."""
-    dataset = Path(dataset)
-    if not dataset.is_dir():
-        raise ValueError(f"dataset {dataset} is not a folder")
-    if (dataset / "gt.log").is_file():
-        return [dataset]
-    scenes = sorted({p.parent for p in list(dataset.glob("*/gt.log"))
-                     + list(dataset.glob("*/fragments/gt.log"))})
-    if not scenes:
-        raise ValueError(f"{dataset} has no gt.log, nor any sub-folder with one; expected the "
-                         "3DMatch layout <scene>/cloud_bin_<i>.ply + gt.log + gt.info")
-    return scenes
-
-
-def scene_name(folder: Path) -> str:
-    """`<scene>` of <scene>/ or <scene>/fragments/."""
-    return folder.parent.name if folder.name == "fragments" else folder.name
-
-
-def fragment_path(scene: Path, index: int, fragments_root: Path | None) -> Path:
-    """cloud_bin_<index>.ply beside gt.log, else under FRAGMENTS/<scene>[/fragments]/."""
-    name = f"cloud_bin_{index}.ply"
-    places = [scene]
-    if fragments_root is not None:
-        places += [fragments_root / scene_name(scene),
-                   fragments_root / scene_name(scene) / "fragments"]
-    for place in places:
-        if (place / name).is_file():
-            return place / name
-    raise ValueError(f"{name} (named by {scene / 'gt.log'}) is in none of "
-                     f"{', '.join(str(p) for p in places)}; pass --fragments ROOT if the "
-                     "clouds are kept apart from the benchmark files")
 
 
 def evaluate_scene(scene: Path, backends: Sequence[str], config: ReconstructionConfig,

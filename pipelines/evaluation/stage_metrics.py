@@ -30,9 +30,10 @@ from pipelines.training.targets import node_correspondences
 from pipelines.io_formats import read_gt_log
 from pipelines.reconstruction.inputs import read_fragment
 
-from .pairs import (FMR_INLIER_RATIO, RR_RMSE, discover_scenes, fragment_path, inlier_ratio,
-                    putative_correspondences, rotation_error_degrees, scene_name,
-                    translation_error)
+from pipelines.dataset_layout import discover_scenes, fragment_path, real_pair_folders, scene_name
+
+from .pairs import (FMR_INLIER_RATIO, RR_RMSE, inlier_ratio, putative_correspondences,
+                    rotation_error_degrees, translation_error)
 
 CLASSICAL_VOXEL = 0.05     # metres: the Open3D tutorial's voxel for room-scale scans
 
@@ -45,15 +46,6 @@ class GroundTruthPair:
     source: np.ndarray
     target: np.ndarray
     transformation: np.ndarray
-
-
-def real_pair_folders(folder: Path) -> list[Path]:
-    """The pair sub-folders (with gt.txt) of a folder laid out as
-    ../shared/data/real_validation, sorted; empty where it has none."""
-    folder = Path(folder)
-    if not folder.is_dir():
-        return []
-    return sorted(p for p in folder.iterdir() if (p / "gt.txt").is_file())
 
 
 def read_real_pairs(folder: Path) -> list[GroundTruthPair]:

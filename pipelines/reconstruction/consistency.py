@@ -36,7 +36,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from ..evaluation.pairs import rotation_error_degrees
+from ..evaluation.motion_errors import rotation_error_degrees
 
 # How far two motions of one edge may move the source's points (metres, at its centroid plus
 # the rotation angle at 1 m) per sqrt(edge on the path): a back-end's answer before ICP may

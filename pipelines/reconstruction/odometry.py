@@ -28,7 +28,7 @@ import numpy as np
 import open3d as o3d
 
 from .config import ReconstructionConfig
-from ..evaluation.pairs import rotation_error_degrees, translation_error
+from ..evaluation.motion_errors import rotation_error_degrees, translation_error
 from .degeneracy import (down_weight_weak_directions, is_degenerate,
                          keep_initial_in_weak_directions, point_to_plane_information,
                          weak_directions)

@@ -10,7 +10,6 @@ import click
 import torch
 
 from pipelines.json_files import read_json_object
-from pipelines.synthetic import SynthConfig, generate_dataset
 
 from o3d_geotr.checkpoint import read_checkpoint
 from o3d_geotr.config import config_from_dict
@@ -21,6 +20,7 @@ from .trainer import RUN_CONFIG, Trainer
 
 def _synthesize(data: Path, scenes: int, seed: int) -> None:
     """Generate the missing synthetic scenes into `data` (keeps the complete ones)."""
+    from pipelines.synthetic import SynthConfig, generate_dataset   # Open3D: only to generate
     resume = (data / "synth_config.json").is_file()
     click.echo(f"synthetic data: {scenes} scenes (seed {seed}) in {data}")
     generate_dataset(data, scenes=scenes, seed=seed, config=SynthConfig(), resume=resume,
@@ -183,3 +183,7 @@ def export_command(run: Path, out: Path, inference: str | None, base: Path | Non
     except ValueError as err:
         raise click.UsageError(str(err)) from None
     click.echo(f"wrote {path} ({path.stat().st_size / 1e6:.1f} MB)")
+
+
+if __name__ == "__main__":   # `python -m pipelines.training.cli`: training alone, without Open3D
+    train_command()

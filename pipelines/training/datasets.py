@@ -24,12 +24,9 @@ import numpy as np
 import torch
 from numpy._core.multiarray import _reconstruct
 
-from pipelines.evaluation.pairs import discover_scenes, fragment_path, scene_name
-from pipelines.evaluation.stage_metrics import real_pair_folders
+from pipelines.dataset_layout import discover_scenes, fragment_path, real_pair_folders, scene_name
 from pipelines.io_formats import read_gt_log, read_overlap_log
-from pipelines.reconstruction.inputs import read_fragment
 
-from o3d_geotr.inputs import voxel_downsample
 from .augmentation import AugmentConfig, augment_pair, limit_points
 
 METADATA_KEYS = ("pcd0", "pcd1", "rotation", "translation", "scene_name")
@@ -141,6 +138,7 @@ def read_points(path: Path) -> np.ndarray:
     elif path.suffix == ".npy":
         points = np.load(path)
     else:
+        from pipelines.reconstruction.inputs import read_fragment   # Open3D, for .ply / .pcd only
         points = np.asarray(read_fragment(path).points)
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"{path}: expected (N, 3) points, got shape {points.shape}")
@@ -163,7 +161,10 @@ class PairDataset:
 
     def _points(self, path: Path) -> np.ndarray:
         points = read_points(path)
-        return voxel_downsample(points, self.voxel_size) if self.voxel_size else points
+        if not self.voxel_size:
+            return points
+        from o3d_geotr.inputs import voxel_downsample    # Open3D; data carried voxelised needs none
+        return voxel_downsample(points, self.voxel_size)
 
     def _pair(self, record: PairRecord, ref: np.ndarray, src: np.ndarray,
               transform: np.ndarray) -> RegistrationPair:
