@@ -29,8 +29,10 @@ from cli import main
 from conftest import require_shared
 from o3d_geotr import load_model
 from o3d_geotr.config import get_config
+from o3d_geotr.inputs import voxel_downsample
 from pipelines.training.augmentation import AugmentConfig, augment_pair
 from pipelines.training.averaging import WeightAverage
+from pipelines.training.carry import carry_dataset
 from pipelines.training.datasets import (PairDataset, PairRecord, fragment_folder_pairs, open_pairs,
                                          predator_pairs, read_points, select_overlap, split_scenes)
 from pipelines.training.losses import (LossConfig, coarse_matching_loss, point_matching_labels,
@@ -449,28 +451,30 @@ def test_cli_validates_on_pair_folders(synth_data, tmp_path):
 
 
 def test_training_runs_where_open3d_is_not_installed(synth_data, tmp_path):
-    """An accelerator image has torch but not Open3D: `python -m pipelines.training.cli`
-    trains on fragments carried as .npy (cloud_bin_<i>.npy + gt.log) and validates on pair
-    folders, with Open3D unimportable."""
+    """An accelerator image has torch but not Open3D: the data carried as voxelised .npy
+    (`carry_dataset`: the same pairs and ground truth), `python -m pipelines.training.cli`
+    trains on the fragments and validates on pair folders with Open3D unimportable."""
     data = tmp_path / "npy"
-    for fragments in sorted(synth_data.glob("*/fragments")):
-        folder = data / fragments.parent.name
-        folder.mkdir(parents=True)
-        for cloud in fragments.glob("cloud_bin_*.ply"):
-            np.save(folder / f"{cloud.stem}.npy", read_points(cloud).astype(np.float32))
-        for log in ("gt.log", "gt_overlap.log"):
-            shutil.copy(fragments / log, folder / log)
+    written = carry_dataset(synth_data, data, 0.05)
+    assert written["clouds"] == len(list(data.glob("*/cloud_bin_*.npy"))) > 0
+    original, carried = fragment_folder_pairs(synth_data), fragment_folder_pairs(data)
+    assert [(r.scene, r.overlap) for r in carried] == [(r.scene, r.overlap) for r in original]
+    assert all(np.array_equal(a.transform, b.transform) for a, b in zip(original, carried))
+    assert np.array_equal(read_points(carried[0].ref_path),
+                          voxel_downsample(read_points(original[0].ref_path), 0.05).astype(np.float32))
     pairs = tmp_path / "pairs"
-    record = fragment_folder_pairs(synth_data)[0]
+    record = original[0]
     (pairs / "one").mkdir(parents=True)
     np.save(pairs / "one" / "source.npy", read_points(record.src_path))
     np.save(pairs / "one" / "target.npy", read_points(record.ref_path))
     np.savetxt(pairs / "one" / "gt.txt", record.transform)
+    carry_dataset(pairs, tmp_path / "pairs_npy", 0.05)
     code = ("import runpy, sys; sys.modules['open3d'] = None; "
             "sys.argv = ['train'] + sys.argv[1:]; "
             "runpy.run_module('pipelines.training.cli', run_name='__main__')")
     run = subprocess.run([sys.executable, "-c", code, "--config", "3dmatch-lite", "--data", str(data),
-                          "--val-data", str(pairs), "--out", str(tmp_path / "run"), "--steps", "1",
+                          "--val-data", str(tmp_path / "pairs_npy"), "--input-voxel-size", "0",
+                          "--out", str(tmp_path / "run"), "--steps", "1",
                           "--val-every", "1", "--val-pairs", "1", "--point-limit", "2500", "--quiet"],
                          capture_output=True, text=True, cwd=Path(__file__).resolve().parents[1])
     assert run.returncode == 0, run.stderr[-2000:]
