@@ -55,13 +55,13 @@ BOUNDARY_BAND = 1e-5
 class SupportIndex:
     """Open3D's KD-tree over one cloud (its hybrid search is about twice as fast as
     scipy's cKDTree for these k-nearest-within-radius queries, and multithreaded); scipy's
-    cKDTree where Open3D is missing or `use_open3d` is False (the same neighbours)."""
+    cKDTree where Open3D is not installed (the same neighbours)."""
 
-    def __init__(self, points: np.ndarray, use_open3d: bool = True):
+    def __init__(self, points: np.ndarray):
         self.points = points
         self.scale = float(np.abs(points).max()) if len(points) else 0.0
         self._search = self._tree = None
-        if len(points) and use_open3d and o3d is not None:
+        if len(points) and o3d is not None:
             self._search = o3d.core.nns.NearestNeighborSearch(o3d.core.Tensor(points))
             self._search.hybrid_index()   # CPU: a KD-tree; the radius comes per query
         elif len(points):
