@@ -57,7 +57,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from multiway import backend_unavailable, make_sequences  # noqa: E402
 from pipelines import reconstruct  # noqa: E402
 from pipelines.atomic import write_json_atomic  # noqa: E402
-from pipelines.evaluation.pairs import rotation_error_degrees  # noqa: E402
+from pipelines.evaluation.motion_errors import rotation_error_degrees  # noqa: E402
 from pipelines.evaluation.trajectory import rigid_alignment  # noqa: E402
 from pipelines.io_formats import read_camera_poses_log, read_overlap_log  # noqa: E402
 from pipelines.reconstruction import registration  # noqa: E402

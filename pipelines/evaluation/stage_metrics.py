@@ -32,8 +32,8 @@ from pipelines.reconstruction.inputs import read_fragment
 
 from pipelines.dataset_layout import discover_scenes, fragment_path, real_pair_folders, scene_name
 
-from .pairs import (FMR_INLIER_RATIO, RR_RMSE, inlier_ratio, putative_correspondences,
-                    rotation_error_degrees, translation_error)
+from .motion_errors import rotation_error_degrees, translation_error
+from .pairs import FMR_INLIER_RATIO, RR_RMSE, inlier_ratio, putative_correspondences
 
 CLASSICAL_VOXEL = 0.05     # metres: the Open3D tutorial's voxel for room-scale scans
 

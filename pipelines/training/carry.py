@@ -20,7 +20,7 @@ from pipelines.atomic import atomic_path
 from pipelines.dataset_layout import discover_scenes, fragment_path, real_pair_folders, scene_name
 from pipelines.io_formats import read_gt_log
 
-from .datasets import read_points
+from .datasets import load_points
 
 SCENE_FILES = ("gt.log", "gt_overlap.log")
 PAIR_FILES = ("gt.txt", "meta.json")
@@ -28,9 +28,7 @@ PAIR_FILES = ("gt.txt", "meta.json")
 
 def _write_cloud(source: Path, target: Path, voxel: float | None) -> int:
     """The cloud of `source` voxelised (None: as it is), as float32 .npy at `target`; bytes."""
-    from o3d_geotr.inputs import voxel_downsample     # Open3D: where the data are made
-    points = read_points(source)
-    points = voxel_downsample(points, voxel) if voxel else points
+    points = load_points(source, voxel)
     with atomic_path(target) as temporary:
         np.save(temporary, points.astype(np.float32))
     return target.stat().st_size

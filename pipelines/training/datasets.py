@@ -145,6 +145,16 @@ def read_points(path: Path) -> np.ndarray:
     return points.astype(np.float64)
 
 
+def load_points(path: Path, voxel_size: float | None) -> np.ndarray:
+    """`read_points`, voxelised at `voxel_size` metres (None or 0: as they are): what a
+    training pair is made of, and what `carry` writes."""
+    points = read_points(path)
+    if not voxel_size:
+        return points
+    from o3d_geotr.inputs import voxel_downsample    # Open3D; data carried voxelised needs none
+    return voxel_downsample(points, voxel_size)
+
+
 class PairDataset:
     """Pairs loaded on demand; `sample(index, epoch)` is augmented with a random stream
     that depends only on (seed, epoch, index), so data never depends on run history."""
@@ -159,13 +169,6 @@ class PairDataset:
     def __len__(self) -> int:
         return len(self.records)
 
-    def _points(self, path: Path) -> np.ndarray:
-        points = read_points(path)
-        if not self.voxel_size:
-            return points
-        from o3d_geotr.inputs import voxel_downsample    # Open3D; data carried voxelised needs none
-        return voxel_downsample(points, self.voxel_size)
-
     def _pair(self, record: PairRecord, ref: np.ndarray, src: np.ndarray,
               transform: np.ndarray) -> RegistrationPair:
         return RegistrationPair(record.name, ref.astype(np.float32), src.astype(np.float32),
@@ -175,8 +178,8 @@ class PairDataset:
         """Augmented training sample."""
         record = self.records[index]
         rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(epoch, index)))
-        ref, src, transform = augment_pair(self._points(record.ref_path),
-                                           self._points(record.src_path), record.transform,
+        ref, src, transform = augment_pair(load_points(record.ref_path, self.voxel_size),
+                                           load_points(record.src_path, self.voxel_size), record.transform,
                                            self.augment, rng)
         return self._pair(record, ref, src, transform)
 
@@ -184,8 +187,8 @@ class PairDataset:
         """Un-augmented pair (validation), point-limited by a fixed per-pair stream."""
         record = self.records[index]
         rng = np.random.default_rng(np.random.SeedSequence(self.seed, spawn_key=(index,)))
-        ref = limit_points(self._points(record.ref_path), self.augment.point_limit, rng)
-        src = limit_points(self._points(record.src_path), self.augment.point_limit, rng)
+        ref = limit_points(load_points(record.ref_path, self.voxel_size), self.augment.point_limit, rng)
+        src = limit_points(load_points(record.src_path, self.voxel_size), self.augment.point_limit, rng)
         return self._pair(record, ref, src, record.transform)
 
     def epoch_order(self, epoch: int) -> np.ndarray:
