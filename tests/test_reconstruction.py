@@ -14,7 +14,9 @@ import numpy as np
 import open3d as o3d
 import pygltflib
 import pytest
+from click.testing import CliRunner
 
+from cli import main
 from conftest import blank_depth
 from pipelines import reconstruct
 from pipelines.evaluation.trajectory import evaluate_trajectory_files
@@ -270,6 +272,30 @@ def test_fragment_folder_input_skips_stage_one(run, tmp_path):
         assert np.linalg.norm(pose[:3, 3] - np.asarray(node.pose)[:3, 3]) < 0.02
     gltf = pygltflib.GLTF2.load_binary(str(tmp_path / "out" / "scene" / "scene.glb"))
     assert gltf.meshes[0].primitives[0].mode == pygltflib.POINTS
+
+
+def test_a_folder_where_no_pair_registers_is_the_first_fragment_named_so(run, tmp_path):
+    """A room and a sphere: their pair fails the weak-edge rule, so the scene is the first
+    fragment alone, the sphere is named with its reason, and the console says what to try."""
+    out, _ = run
+    folder = tmp_path / "fragments"
+    folder.mkdir()
+    shutil.copy(out / "fragments" / "fragment_000.ply", folder / "cloud_bin_0.ply")
+    sphere = o3d.geometry.TriangleMesh.create_sphere(radius=1.5, resolution=100)
+    o3d.io.write_point_cloud(str(folder / "cloud_bin_1.ply"),
+                             o3d.geometry.PointCloud(sphere.vertices))
+    config = tmp_path / "config.json"
+    config.write_text(json.dumps({**CONFIG, "render_preview": False}))
+    result = CliRunner().invoke(main, ["reconstruct", str(folder), "--out", str(tmp_path / "out"),
+                                       "--config", str(config), "--quiet"])
+    assert result.exit_code == 0, result.output
+    assert f"not placed: {folder / 'cloud_bin_1.ply'}: no pair of it passed" in result.output
+    assert "the scene is the first fragment alone" in result.output
+    report = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert report["stages"]["registration"]["fragments_in_graph"] == [0]
+    entries = read_trajectory_log(tmp_path / "out" / "scene" / "trajectory.log")
+    assert [meta[0] for meta, _ in entries] == [0]
+    np.testing.assert_allclose(entries[0][1], np.identity(4), atol=1e-9)
 
 
 @pytest.mark.slow

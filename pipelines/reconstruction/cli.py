@@ -90,5 +90,8 @@ def reconstruct_command(input: Path | None, out: Path, config_path: Path | None,
                f"resumed: {', '.join(resumed) or 'nothing'}")
     for entry in not_placed:
         click.echo(f"not placed: {entry['fragment']}: {entry['reason']}")
+    if not_placed and len(registration["fragments_in_graph"]) == 1:
+        click.echo("no pair of fragments was registered, so the scene is the first fragment "
+                   "alone: lower min_overlap_ratio, try another back-end or check the input")
     click.echo(f"scene: {out / report['outputs']['mesh']}, {out / report['outputs']['glb']}, "
                f"{out / report['outputs']['trajectory_log']}; report: {out / REPORT}")

@@ -215,8 +215,10 @@ def register_fragments(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Poin
     pairs passes the weak-edge rule cannot be placed: the graph holds the largest connected
     set of fragments (all of them for RGB-D input, which odometry edges connect). Without
     odometry, the edges that the placement most of them agree on contradicts are rejected
-    (`consistency.py`). A sequence that makes one fragment has nothing to register: its graph
-    is that fragment alone.
+    (`consistency.py`). Where no pair is kept, the graph is the first fragment alone (the world
+    frame, as in Open3D's reconstruction system) and every other fragment is named with its
+    reason (`not_placed_reasons`), so a run of hours still ends with a scene and a report; a
+    sequence that makes one fragment has nothing to register and ends the same way.
     """
     verification = verification_clouds(clouds, config.registration.voxel_size)
     edges = []
@@ -233,12 +235,4 @@ def register_fragments(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Poin
         for n, reason in contradicted_edges(edges, centres).items():
             edges[n] = {**edges[n], "kept": False, "reason": reason, "contradicted": True}
     nodes = largest_component(len(paths), edges)
-    if len(nodes) < 2 and len(paths) > 1:
-        contradicted = sum(bool(e.get("contradicted")) for e in edges)
-        why = (f"{contradicted} pair(s) passed the weak-edge rule but contradict each other "
-               "and no loop of agreeing pairs decides between them" if contradicted else
-               "every pair failed the weak-edge rule")
-        raise ValueError(f"no two of the {len(paths)} fragments in {paths[0].parent} could be "
-                         f"registered ({why}); lower min_overlap_ratio, try another back-end "
-                         "or check the input")
     return build_pose_graph(nodes, edges, chain_poses(nodes, edges)), edges, nodes
