@@ -11,8 +11,9 @@ from click.testing import CliRunner
 
 from cli import main
 from conftest import require_shared
-from pipelines.evaluation.pairs import (discover_scenes, evaluate_pairs, fragment_path,
-                                        rotation_error_degrees, transformation_rmse)
+from pipelines.dataset_layout import discover_scenes, fragment_path
+from pipelines.evaluation.motion_errors import rotation_error_degrees
+from pipelines.evaluation.pairs import evaluate_pairs, transformation_rmse
 from pipelines.evaluation.trajectory import evaluate_trajectory_files, rigid_alignment
 from pipelines.io_formats import FragmentPairs, write_camera_poses_log, write_gt_info, \
     write_gt_log
