@@ -243,6 +243,12 @@ def test_resume_after_kill_gives_same_trajectory(run, tmp_path, kill_when):
             == (out / "scene" / "integrated.ply").read_bytes())
 
 
+def _write_sphere(path: Path) -> None:
+    """A 1.5 m sphere's vertices as a fragment: it matches nothing in a room."""
+    sphere = o3d.geometry.TriangleMesh.create_sphere(radius=1.5, resolution=100)
+    o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(sphere.vertices))
+
+
 def test_fragment_folder_input_skips_stage_one(run, tmp_path):
     """Fragments 0, 2, 3 are the RGB-D run's; fragment 1 is a sphere, which matches nothing
     in a room, so it is not placed (named, with the reason) and left out of the trajectory
@@ -252,9 +258,7 @@ def test_fragment_folder_input_skips_stage_one(run, tmp_path):
     folder.mkdir()
     for i, k in ((0, 0), (2, 1), (3, 2)):
         shutil.copy(out / "fragments" / f"fragment_{k:03d}.ply", folder / f"cloud_bin_{i}.ply")
-    sphere = o3d.geometry.TriangleMesh.create_sphere(radius=1.5, resolution=100)
-    o3d.io.write_point_cloud(str(folder / "cloud_bin_1.ply"),
-                             o3d.geometry.PointCloud(sphere.vertices))
+    _write_sphere(folder / "cloud_bin_1.ply")
     report = reconstruct(folder, tmp_path / "out", {**CONFIG, "render_preview": False})
     assert report["input_kind"] == "fragments" and "fragments" not in report["stages"]
     assert "preview" not in report["stages"] and report["outputs"]["preview"] is None
@@ -281,9 +285,7 @@ def test_a_folder_where_no_pair_registers_is_the_first_fragment_named_so(run, tm
     folder = tmp_path / "fragments"
     folder.mkdir()
     shutil.copy(out / "fragments" / "fragment_000.ply", folder / "cloud_bin_0.ply")
-    sphere = o3d.geometry.TriangleMesh.create_sphere(radius=1.5, resolution=100)
-    o3d.io.write_point_cloud(str(folder / "cloud_bin_1.ply"),
-                             o3d.geometry.PointCloud(sphere.vertices))
+    _write_sphere(folder / "cloud_bin_1.ply")
     config = tmp_path / "config.json"
     config.write_text(json.dumps({**CONFIG, "render_preview": False}))
     result = CliRunner().invoke(main, ["reconstruct", str(folder), "--out", str(tmp_path / "out"),
