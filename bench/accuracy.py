@@ -5,17 +5,22 @@ Real pairs (the acceptance benchmark), stage by stage:
 
     python bench/accuracy.py --real ../shared/data/real_validation [--weights CHECKPOINT]
         [--orientations 1] [--backends geotransformer,fpfh-ransac,kiss-matcher] [--seeds 3]
-        [--rotations K [--max-degrees 30]] [--synthetic-pairs 60] [--output result.json] [--markdown]
+        [--rotations K [--max-degrees 30]] [--synthetic-pairs 60] [--input-scale 1]
+        [--output result.json] [--markdown]
 
 prints per pair and per band (3DMatch > 30 % overlap, 3DLoMatch 10-30 %) the paper's stage
 metrics (`pipelines.evaluation.stage_metrics`): patch inlier ratio (PIR, coarse matching),
-inlier ratio (IR, fine matching), feature-matching recall (FMR), RRE / RTE of the registered
-pairs, registration recall (RR: mean source-point displacement < 0.2 m) and the median
-seconds per pair of GeoTransformer (one network pass unless --orientations), FPFH + RANSAC
-5 cm (each of --seeds seeds; IR of its mutual FPFH matches) and KISS-Matcher 5 cm, all in
-one run. The acceptance figures are those of the pairs as given.
+inlier ratio (IR, fine matching; per pair also IR_answer, the same under GeoTransformer's
+answer: above IR on a failed pair, its matches favour the wrong answer), feature-matching
+recall (FMR), RRE / RTE of the registered pairs, registration recall (RR: mean
+source-point displacement < 0.2 m) and the median seconds per pair of GeoTransformer (one
+network pass unless --orientations), FPFH + RANSAC 5 cm (each of --seeds seeds; IR of its
+mutual FPFH matches) and KISS-Matcher 5 cm, all in one run. The acceptance figures are those
+of the pairs as given.
 - `--rotations K` adds K copies of each pair with its source turned by up to --max-degrees
   (more trials of the same geometry, for choosing checkpoints).
+- `--input-scale S` runs GeoTransformer on the clouds scaled by S: the same weights at a voxel
+  S times finer, for the cost and accuracy of a finer scale without training one.
 - `--synthetic-pairs N` adds up to N non-consecutive held-out synthetic pairs per band from
   --data (bands "synthetic 3DMatch" / "synthetic 3DLoMatch"), the same metrics beside the
   real ones.
@@ -143,9 +148,9 @@ def real_benchmark(args: argparse.Namespace) -> None:
     model = o3d_geotr.load_model(args.weights) if "geotransformer" in backends else None
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         rows = stage_metrics.evaluate(pairs, model, backends, tuple(range(args.seeds)),
-                                      args.orientations)
+                                      args.orientations, args.input_scale)
     for row in rows:
-        measured = "  ".join(f"{key} {row[key]:.3f}" for key in ("PIR", "IR", "RMSE", "RRE", "RTE", "seconds")
+        measured = "  ".join(f"{key} {row[key]:.3f}" for key in ("PIR", "IR", "IR_answer", "RMSE", "RRE", "RTE", "seconds")
                              if key in row)
         print(f"{row['pair']:<40}{row['band']:<10}{row['backend']:<15}seed {row['seed']}  {measured}")
     table = stage_metrics.band_table(rows)
@@ -153,6 +158,7 @@ def real_benchmark(args: argparse.Namespace) -> None:
     if args.output:
         args.output.write_text(json.dumps({"weights": args.weights or "bundled",
                                            "orientations": args.orientations,
+                                           "input_scale": args.input_scale,
                                            "table": table, "rows": rows}, indent=1))
 
 
@@ -170,6 +176,9 @@ def main() -> None:
                         help="folder of real pairs (../shared/data/real_validation layout)")
     parser.add_argument("--orientations", type=int, default=1,
                         help="GeoTransformer passes with --real (1: the shipped default)")
+    parser.add_argument("--input-scale", type=float, default=1.0,
+                        help="with --real: GeoTransformer sees the clouds scaled by this (2: the "
+                             "network at half its voxel, the reference's 2.5 cm for the 5 cm model)")
     parser.add_argument("--seeds", type=int, default=3, help="FPFH + RANSAC seeds with --real")
     parser.add_argument("--rotations", type=int, default=0,
                         help="with --real: also this many copies of each pair, its source turned "

@@ -45,10 +45,21 @@ def test_geotransformer_stage_metrics_follow_the_ground_truth(real_pair):
     model = o3d_geotr.load_model()
     good = stage_metrics.geotransformer_metrics(model, real_pair)
     assert good["RR"] == 1.0 and good["PIR"] > 0.1 and good["IR"] > 0.03
+    assert good["IR_answer"] == pytest.approx(good["IR"], abs=0.02)   # the answer is near the truth
     moved = stage_metrics.GroundTruthPair(PAIR, "3DMatch", real_pair.source, real_pair.target,
                                           _shifted(real_pair.transformation, 5.0))
     wrong = stage_metrics.geotransformer_metrics(model, moved)
     assert wrong["PIR"] == 0.0 and wrong["IR"] == 0.0 and wrong["RR"] == 0.0
+    assert wrong["IR_answer"] == good["IR_answer"]                      # the answer did not move
+
+
+def test_stage_metrics_at_a_finer_input_scale_stay_in_metres(real_pair):
+    """With the clouds scaled x2 for the network (a 2.5 cm geometry for the 5 cm model) the
+    errors come back in metres and the patches are checked against the truth in network units:
+    the pair (1.5 m apart) still registers with overlapping patches."""
+    import o3d_geotr
+    finer = stage_metrics.geotransformer_metrics(o3d_geotr.load_model(), real_pair, input_scale=2.0)
+    assert finer["RR"] == 1.0 and finer["RTE"] < 0.1 and finer["PIR"] > 0.1
 
 
 def test_kiss_matcher_registers_a_real_pair(real_pair):

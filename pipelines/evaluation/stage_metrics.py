@@ -78,21 +78,32 @@ def motion_errors(estimate: np.ndarray, truth: np.ndarray, source: np.ndarray) -
 
 
 def geotransformer_metrics(model, pair: GroundTruthPair, seed: int = 0,
-                           orientations: int = 1) -> dict:
+                           orientations: int = 1, input_scale: float = 1.0) -> dict:
     """Stage metrics of `model` (a loaded `GeoTransformerRegistration`): PIR and IR of its
     network pass on the pair as given, errors and seconds of the public call
-    `registration_geotransformer` with `orientations` passes (1: the shipped default)."""
+    `registration_geotransformer` with `orientations` passes (1: the shipped default).
+    input_scale: the network sees the clouds scaled by it (2: its geometry at half its voxel,
+    as a model configured at half the voxel size would see them). IR_answer: the IR under the
+    answer instead of the truth; above IR on a failed pair, the correspondences agree with the
+    wrong answer more than with the truth, so matching failed, not the estimator."""
     import o3d_geotr
     start = time.perf_counter()
     result = o3d_geotr.registration_geotransformer(pair.source, pair.target, model=model,
-                                                   seed=seed, orientations=orientations)
+                                                   seed=seed, orientations=orientations,
+                                                   scale=input_scale)
     seconds = time.perf_counter() - start
-    out, src_points, _ = model.network_output(pair.source, pair.target, seed=seed)
+    out, src_points, _ = model.network_output(pair.source, pair.target, seed=seed,
+                                              scale=input_scale)
     truth = torch.from_numpy(pair.transformation).float()
+    truth[:3, 3] *= input_scale                                      # network units
     corr = node_correspondences(out["ref"], out["src"], truth, model.cfg.matching_radius)
     stages = pair_metrics(out, truth, corr, torch.from_numpy(src_points))   # the trainer's PIR, IR
+    answer = torch.from_numpy(np.asarray(result.transformation)).float()
+    answer[:3, 3] *= input_scale
+    agreeing = pair_metrics(out, answer, corr, torch.from_numpy(src_points))["IR"]
     errors = motion_errors(np.asarray(result.transformation), pair.transformation, pair.source)
-    return {"PIR": stages["PIR"], "IR": stages["IR"], **errors, "seconds": seconds,
+    return {"PIR": stages["PIR"], "IR": stages["IR"], "IR_answer": agreeing, **errors,
+            "seconds": seconds,
             "superpoint_pairs_overlapping": int(len(corr[0])),
             "correspondences": int(len(out["src_corr_points"]))}
 
@@ -163,15 +174,17 @@ def read_fragment_pairs(dataset: Path, band: str, fragments_root: Path | None = 
 
 
 def evaluate(pairs: list[GroundTruthPair], model, backends: tuple[str, ...],
-             seeds: tuple[int, ...] = (0, 1, 2), orientations: int = 1) -> list[dict]:
+             seeds: tuple[int, ...] = (0, 1, 2), orientations: int = 1,
+             input_scale: float = 1.0) -> list[dict]:
     """One row per (pair, back-end, seed): `geotransformer` (`model` with `orientations`
-    passes, seed 0 only: one pass is deterministic), `fpfh-ransac` (each seed; with its putative matches' IR),
+    passes on the clouds scaled by `input_scale`, seed 0 only: one pass is deterministic), `fpfh-ransac` (each seed; with its putative matches' IR),
     `kiss-matcher` (deterministic, once)."""
     rows = []
     for pair in pairs:
         for backend in backends:
             if backend == "geotransformer":
-                runs = [(0, geotransformer_metrics(model, pair, orientations=orientations))]
+                runs = [(0, geotransformer_metrics(model, pair, orientations=orientations,
+                                                     input_scale=input_scale))]
             elif backend == "fpfh-ransac":
                 ir = fpfh_inlier_ratio(pair)
                 runs = [(seed, {**classical_metrics(backend, pair, seed), "IR": ir}) for seed in seeds]
