@@ -23,7 +23,7 @@ from .allocator import tune_malloc
 from .checkpoint import check_state_dict, read_checkpoint
 from .config import GeoTransformerConfig, config_from_dict, get_config
 from .inputs import (NetworkClouds, as_points, budget_notice, check_not_empty, drop_non_finite,
-                     extent, fit_budgets, scale_notice, warn_if_wrong_units)
+                     extent, finite_cloud, fit_budgets, scale_notice, warn_if_wrong_units)
 from .model import GeoTransformer
 from .ops.pyramid import calibrate_neighbor_limits
 from .registration.orientations import apply_motion, motions_about_centroid, overlap_shares
@@ -353,18 +353,28 @@ def _estimate(src: np.ndarray, ref: np.ndarray, scores: np.ndarray, estimation: 
     return ransac_correspondences(src_t, ref_t, distance, seed=seed).numpy()
 
 
-def _legacy(cloud, name: str) -> o3d.geometry.PointCloud:
-    if isinstance(cloud, o3d.geometry.PointCloud):
-        return cloud
-    points = as_points(cloud, name)
-    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[np.isfinite(points).all(1)]))
+def _finite_legacy(cloud, name: str) -> tuple[o3d.geometry.PointCloud, np.ndarray | None]:
+    """The cloud's finite points as a legacy cloud, and their rows in the caller's cloud (None:
+    all of them); the network pass has already warned about the dropped ones."""
+    if not isinstance(cloud, o3d.geometry.PointCloud):
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(as_points(cloud, name)))
+    return finite_cloud(cloud, name, notify=False)
 
 
 def evaluate(source, target, transformation: np.ndarray, max_correspondence_distance: float
              ) -> reg.RegistrationResult:
-    """Open3D's `evaluate_registration` (fitness, inlier_rmse, correspondence_set) for a transform."""
-    result = reg.evaluate_registration(_legacy(source, "source"), _legacy(target, "target"),
-                                       max_correspondence_distance, np.asarray(transformation))
+    """Open3D's `evaluate_registration` (fitness, inlier_rmse, correspondence_set) for a
+    transform, over the finite points; the correspondences index the caller's clouds."""
+    (src, src_rows), (ref, ref_rows) = _finite_legacy(source, "source"), _finite_legacy(target, "target")
+    result = reg.evaluate_registration(src, ref, max_correspondence_distance,
+                                       np.asarray(transformation))
+    if src_rows is not None or ref_rows is not None:
+        pairs = np.asarray(result.correspondence_set, dtype=np.int64).reshape(-1, 2)
+        if src_rows is not None:
+            pairs[:, 0] = src_rows[pairs[:, 0]]
+        if ref_rows is not None:
+            pairs[:, 1] = ref_rows[pairs[:, 1]]
+        result.correspondence_set = o3d.utility.Vector2iVector(pairs.astype(np.int32))
     result.transformation = np.asarray(transformation, dtype=np.float64)
     return result
 
@@ -374,7 +384,8 @@ def get_information_matrix(source, target, transformation: np.ndarray,
     """6x6 information matrix of a pairwise edge, Open3D's
     `get_information_matrix_from_point_clouds` semantics (for pose graphs)."""
     return np.asarray(reg.get_information_matrix_from_point_clouds(
-        _legacy(source, "source"), _legacy(target, "target"), max_correspondence_distance,
+        _finite_legacy(source, "source")[0], _finite_legacy(target, "target")[0],
+        max_correspondence_distance,
         np.asarray(transformation)))
 
 

@@ -9,7 +9,17 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 
+from .inputs import finite_cloud
+
 reg = o3d.pipelines.registration
+
+
+def finite_pair(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud
+                ) -> tuple[o3d.geometry.PointCloud, o3d.geometry.PointCloud]:
+    """Both clouds without their NaN/inf points, with a warning that says how many went:
+    on organised depth-camera scans (NaN where depth is missing) Open3D's voxel grid and
+    features return identity at fitness 0 without a word."""
+    return finite_cloud(source, "source")[0], finite_cloud(target, "target")[0]
 
 
 def downsample_with_normals(pcd: o3d.geometry.PointCloud,
@@ -33,6 +43,7 @@ def registration_fpfh_ransac(source: o3d.geometry.PointCloud, target: o3d.geomet
                              confidence: float = 0.999, seed: int = 0) -> reg.RegistrationResult:
     """FPFH + RANSAC global registration exactly as Open3D's tutorial sets it up."""
     o3d.utility.random.seed(seed)
+    source, target = finite_pair(source, target)
     src_down, src_fpfh = preprocess_fpfh(source, voxel_size)
     tgt_down, tgt_fpfh = preprocess_fpfh(target, voxel_size)
     distance = 1.5 * voxel_size
@@ -48,6 +59,7 @@ def registration_fgr(source: o3d.geometry.PointCloud, target: o3d.geometry.Point
                      voxel_size: float = 0.05, seed: int = 0) -> reg.RegistrationResult:
     """Fast Global Registration on FPFH features (tutorial: max distance 0.5 x voxel)."""
     o3d.utility.random.seed(seed)
+    source, target = finite_pair(source, target)
     src_down, src_fpfh = preprocess_fpfh(source, voxel_size)
     tgt_down, tgt_fpfh = preprocess_fpfh(target, voxel_size)
     option = reg.FastGlobalRegistrationOption(maximum_correspondence_distance=0.5 * voxel_size)
@@ -68,6 +80,7 @@ def registration_kiss_matcher(source: o3d.geometry.PointCloud, target: o3d.geome
     except ImportError:
         raise ValueError("the kiss-matcher back-end needs the KISS-Matcher package: "
                          "pip install kiss-matcher (or pip install 'o3d_geotr[kiss]')") from None
+    source, target = finite_pair(source, target)
     matcher = kiss_matcher.KISSMatcher(kiss_matcher.KISSMatcherConfig(voxel_size))
     solution = matcher.estimate(np.asarray(source.points, dtype=np.float32),
                                 np.asarray(target.points, dtype=np.float32))

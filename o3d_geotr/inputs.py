@@ -44,17 +44,36 @@ def as_points(cloud, name: str) -> np.ndarray:
     return points.astype(np.float64, copy=False)
 
 
-def drop_non_finite(points: np.ndarray, name: str, min_points: int) -> tuple[np.ndarray, np.ndarray]:
-    """Remove rows with NaN/inf (warning); returns (points, kept row indices)."""
-    finite = np.isfinite(points).all(axis=1)
-    kept = np.nonzero(finite)[0]
+def finite_rows(points: np.ndarray, name: str, min_points: int, notify: bool = True,
+                stacklevel: int = 3) -> np.ndarray:
+    """Indices of the rows without NaN/inf; a warning names how many were dropped (organised
+    depth-camera scans mark missing depth with NaN), a ValueError when too few remain."""
+    kept = np.nonzero(np.isfinite(points).all(axis=1))[0]
     if len(kept) < len(points):
         if len(kept) < min_points:
             raise ValueError(f"{name}: only {len(kept)} of {len(points)} points have finite "
                              f"coordinates (NaN/inf elsewhere); at least {min_points} are needed")
-        warnings.warn(f"{name}: dropped {len(points) - len(kept)} points with NaN/inf coordinates",
-                      stacklevel=3)
+        if notify:
+            warnings.warn(f"{name}: dropped {len(points) - len(kept)} points with NaN/inf "
+                          f"coordinates", stacklevel=stacklevel)
+    return kept
+
+
+def drop_non_finite(points: np.ndarray, name: str, min_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """Remove rows with NaN/inf (warning); returns (points, kept row indices)."""
+    kept = finite_rows(points, name, min_points, stacklevel=4)
     return points[kept], kept
+
+
+def finite_cloud(cloud: o3d.geometry.PointCloud, name: str, min_points: int = 1,
+                 notify: bool = True) -> tuple[o3d.geometry.PointCloud, np.ndarray | None]:
+    """A legacy cloud without its NaN/inf points (colours and normals kept) and the kept row
+    indices; the cloud itself and None when every point is finite. Open3D's KD-trees, voxel
+    grids and features return nothing useful for clouds with NaN points."""
+    kept = finite_rows(np.asarray(cloud.points), name, min_points, notify, stacklevel=4)
+    if len(kept) == len(cloud.points):
+        return cloud, None
+    return cloud.select_by_index(kept), kept
 
 
 def check_not_empty(points: np.ndarray, name: str, min_points: int) -> None:

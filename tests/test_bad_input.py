@@ -35,6 +35,46 @@ def test_nan_points_are_dropped_with_a_warning(golden_model, pair):
     assert np.all(np.isfinite(src[corr.source_indices]))
 
 
+def _with_nan_rows(points: np.ndarray) -> tuple[o3d.geometry.PointCloud, np.ndarray]:
+    """An organised-scan-like legacy cloud: the points with a NaN row after every 10th, and
+    the rows that hold the points."""
+    rows = np.arange(len(points)) + np.arange(len(points)) // 10
+    padded = np.full((rows[-1] + 1, 3), np.nan)
+    padded[rows] = points
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(padded)), rows
+
+
+def test_nan_points_leave_the_evaluation_to_the_finite_points(golden_model, pair):
+    """Legacy clouds with NaN rows (organised Kinect PCDs) get the answer, fitness and RMSE of
+    their finite points, and the correspondences index the caller's rows."""
+    clean = [o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p)) for p in pair]
+    (src, src_rows), (ref, ref_rows) = _with_nan_rows(pair[0]), _with_nan_rows(pair[1])
+    expected = o3d_geotr.registration_geotransformer(*clean, model=golden_model)
+    with pytest.warns(UserWarning, match="source: dropped 399 points with NaN/inf"):
+        result = o3d_geotr.registration_geotransformer(src, ref, model=golden_model)
+    np.testing.assert_array_equal(result.transformation, expected.transformation)
+    assert len(expected.correspondence_set) > 20          # something to compare
+    assert result.fitness == expected.fitness and result.inlier_rmse == expected.inlier_rmse
+    pairs, clean_pairs = np.asarray(result.correspondence_set), np.asarray(expected.correspondence_set)
+    np.testing.assert_array_equal(pairs, np.stack([src_rows[clean_pairs[:, 0]],
+                                                   ref_rows[clean_pairs[:, 1]]], axis=1))
+
+
+@pytest.mark.parametrize("backend", ["registration_fpfh_ransac", "registration_fgr"])
+def test_classical_back_ends_drop_nan_points_with_a_warning(pair, backend):
+    """On clouds with NaN rows Open3D's FPFH gives identity at fitness 0 without a word; the
+    back-ends answer as on the finite points and say what they dropped."""
+    from o3d_geotr import baselines
+    register = getattr(baselines, backend)
+    clean = [o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p)) for p in pair]
+    expected = register(*clean)
+    with pytest.warns(UserWarning, match="target: dropped 399 points with NaN/inf"):
+        result = register(_with_nan_rows(pair[0])[0], _with_nan_rows(pair[1])[0])
+    assert len(expected.correspondence_set) > 20          # something to compare
+    np.testing.assert_array_equal(result.transformation, expected.transformation)
+    assert result.fitness == expected.fitness
+
+
 def test_all_but_few_points_non_finite(golden_model, pair):
     src = np.full((500, 3), np.inf)
     src[:5] = 0.0

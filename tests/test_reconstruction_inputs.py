@@ -17,7 +17,7 @@ from pipelines.reconstruction.cli import metres_or_auto
 from pipelines.reconstruction.config import (DEFAULT_CONFIG, STAGE_SETTINGS,
                                             ReconstructionConfig, load_config)
 from pipelines.reconstruction.depth_range import auto_depth_max, sample_frame_indices
-from pipelines.reconstruction.inputs import FragmentSet, RGBDSequence, discover_input
+from pipelines.reconstruction.inputs import FragmentSet, RGBDSequence, discover_input, read_fragment
 from pipelines.reconstruction.workers import worker_count
 
 SHARED = Path(__file__).resolve().parents[1].parent / "shared"
@@ -190,6 +190,33 @@ def test_cut_short_fragment_is_a_clear_error_and_nothing_is_written(tmp_path, as
     assert result.exit_code == 2, result.output
     assert "cloud_bin_1.ply is cut short" in result.output and "16000" in result.output
     assert result.output.strip().count("\n") == 0
+    assert not (tmp_path / "out").exists()
+
+
+def test_fragments_lose_their_nan_points_with_a_warning(tmp_path):
+    """Fragments saved from organised scans hold NaN rows; Open3D's KD-trees and voxel grids
+    return nothing useful for them, so they are dropped on reading and the count is named."""
+    points = np.random.default_rng(0).random((100, 3))
+    points[::10] = np.nan
+    path = tmp_path / "cloud_bin_0.ply"
+    o3d.io.write_point_cloud(str(path), o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)))
+    with pytest.warns(UserWarning, match="cloud_bin_0.ply: dropped 10 points with NaN/inf"):
+        cloud = read_fragment(path)
+    np.testing.assert_allclose(np.asarray(cloud.points), points[np.isfinite(points).all(1)])
+
+
+def test_fragment_with_no_finite_point_is_a_clear_error_and_nothing_is_written(tmp_path):
+    fragments = tmp_path / "fragments"
+    fragments.mkdir()
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        points = rng.random((2000, 3)) if i != 1 else np.full((2000, 3), np.nan)
+        o3d.io.write_point_cloud(str(fragments / f"cloud_bin_{i}.ply"),
+                                 o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)))
+    result = CliRunner().invoke(main, ["reconstruct", str(fragments), "--out",
+                                       str(tmp_path / "out"), "--quiet"])
+    assert result.exit_code == 2, result.output
+    assert "cloud_bin_1.ply: only 0 of 2000 points have finite coordinates" in result.output
     assert not (tmp_path / "out").exists()
 
 

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import open3d as o3d
 
+from o3d_geotr.inputs import finite_cloud
 from pipelines.ply_files import check_ply_complete
 
 from .config import ReconstructionConfig
@@ -248,8 +249,12 @@ def discover_fragments(root: str | Path) -> FragmentSet:
         found = f"only {files[0]}" if files else "no *.ply file"
         raise ValueError(f"{root} holds {found}; multiway registration needs at least two "
                          "fragment point clouds")
-    for path in files:          # before anything is written: a cut-short file stops the run
-        check_ply_complete(path)
+    # Before anything is written, a cut-short file or one without a finite point stops the
+    # run; the NaN points a file loses are named when the run reads it.
+    for path in files:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            read_fragment(path)
     return FragmentSet(root, tuple(files))
 
 
@@ -269,10 +274,10 @@ def discover_input(root: str | Path, config: ReconstructionConfig) -> RGBDSequen
 
 
 def read_fragment(path: Path) -> o3d.geometry.PointCloud:
-    """Read a fragment point cloud; raise ValueError naming the file if it is cut short or
-    has no points."""
+    """Read a fragment point cloud without its NaN/inf points (a warning says how many);
+    raise ValueError naming the file if it is cut short or has no finite points."""
     check_ply_complete(path)
     cloud = o3d.io.read_point_cloud(str(path))
     if cloud.is_empty():
         raise ValueError(f"{path} could not be read as a point cloud or has no points")
-    return cloud
+    return finite_cloud(cloud, str(path))[0]
