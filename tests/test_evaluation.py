@@ -89,6 +89,15 @@ def test_ate_cli_bad_file_is_one_line(tmp_path):
     assert result.output.strip().count("\n") == 0 and "est.txt:1" in result.output
 
 
+def test_ate_of_trajectories_too_short_to_align_says_so(tmp_path):
+    ground_truth, estimated = square_trajectory(0.02)
+    write_camera_poses_log(tmp_path / "gt.log", np.array(ground_truth))
+    write_camera_poses_log(tmp_path / "est.log", np.array(estimated[:2]))
+    with pytest.raises(ValueError, match="est.log holds 2 poses and .*gt.log 4; the ATE's rigid "
+                                         "alignment needs at least 3 in each"):
+        evaluate_trajectory_files(tmp_path / "est.log", tmp_path / "gt.log")
+
+
 def test_transformation_rmse_by_hand():
     ground_truth = rigid([0.2, 0.1, -0.3], [1.0, 2.0, 3.0])
     information = np.diag([4.0, 4, 4, 1, 1, 1])

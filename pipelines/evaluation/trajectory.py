@@ -88,6 +88,9 @@ def evaluate_trajectory_files(estimated: str | Path, ground_truth: str | Path,
     pairs, association = associate(est_stamps, gt_stamps), "timestamp"
     if len(pairs) < 3 and len(est_poses) == len(gt_poses) >= 3:
         pairs, association = [(i, i) for i in range(len(est_poses))], "order"
+    if min(len(est_poses), len(gt_poses)) < 3:
+        raise ValueError(f"{estimated} holds {len(est_poses)} poses and {ground_truth} "
+                         f"{len(gt_poses)}; the ATE's rigid alignment needs at least 3 in each")
     if len(pairs) < 3:
         raise ValueError(f"only {len(pairs)} poses of {estimated} match {ground_truth} in time "
                          f"(within {MAX_TIME_DIFFERENCE} s) and the files hold different numbers "
