@@ -385,8 +385,7 @@ def get_information_matrix(source, target, transformation: np.ndarray,
     `get_information_matrix_from_point_clouds` semantics (for pose graphs)."""
     return np.asarray(reg.get_information_matrix_from_point_clouds(
         _finite_legacy(source, "source")[0], _finite_legacy(target, "target")[0],
-        max_correspondence_distance,
-        np.asarray(transformation)))
+        max_correspondence_distance, np.asarray(transformation)))
 
 
 def load_model(weights=None, config: str | GeoTransformerConfig = "3dmatch", device: str = "cpu",

@@ -103,8 +103,7 @@ def geotransformer_metrics(model, pair: GroundTruthPair, seed: int = 0,
     agreeing = pair_metrics(out, answer, corr, torch.from_numpy(src_points))["IR"]
     errors = motion_errors(np.asarray(result.transformation), pair.transformation, pair.source)
     return {"PIR": stages["PIR"], "IR": stages["IR"], "IR_answer": agreeing, **errors,
-            "seconds": seconds,
-            "superpoint_pairs_overlapping": int(len(corr[0])),
+            "seconds": seconds, "superpoint_pairs_overlapping": int(len(corr[0])),
             "correspondences": int(len(out["src_corr_points"]))}
 
 
@@ -177,8 +176,9 @@ def evaluate(pairs: list[GroundTruthPair], model, backends: tuple[str, ...],
              seeds: tuple[int, ...] = (0, 1, 2), orientations: int = 1,
              input_scale: float = 1.0) -> list[dict]:
     """One row per (pair, back-end, seed): `geotransformer` (`model` with `orientations`
-    passes on the clouds scaled by `input_scale`, seed 0 only: one pass is deterministic), `fpfh-ransac` (each seed; with its putative matches' IR),
-    `kiss-matcher` (deterministic, once)."""
+    passes on the clouds scaled by `input_scale`, seed 0 only: one pass is deterministic),
+    `fpfh-ransac` (each seed; with its putative matches' IR), `kiss-matcher` (deterministic,
+    once)."""
     rows = []
     for pair in pairs:
         for backend in backends:
