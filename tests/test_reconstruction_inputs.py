@@ -166,6 +166,13 @@ def test_unrelated_folder(tmp_path):
     assert "no depth/ folder and no *.ply" in error_of(tmp_path)
 
 
+def test_depth_without_colour_says_what_to_add(tmp_path):
+    (tmp_path / "depth").mkdir()
+    message = error_of(tmp_path)
+    assert "has depth/ but no colour folder (color/, image/, rgb/)" in message
+    assert "put the colour images in one of them" in message
+
+
 def test_fragment_folder_with_one_file(tmp_path):
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.random.rand(10, 3)))
     o3d.io.write_point_cloud(str(tmp_path / "cloud_bin_0.ply"), cloud)

@@ -225,7 +225,10 @@ def discover_rgbd_sequence(root: str | Path, config: ReconstructionConfig) -> RG
     root = Path(root)
     color_dir = next((root / name for name in COLOR_FOLDERS if (root / name).is_dir()), None)
     if color_dir is None:
-        raise ValueError(f"{root} has depth/ but no colour folder ({'/, '.join(COLOR_FOLDERS)}/)")
+        raise ValueError(f"{root} has depth/ but no colour folder ({'/, '.join(COLOR_FOLDERS)}/): "
+                         "fragments fuse colour and depth pairs, as in Open3D's reconstruction "
+                         "system; put the colour images in one of them (a folder of fragment "
+                         ".ply files needs no images)")
     colors, depths = _image_files(color_dir), _image_files(root / "depth")
     if not colors or not depths:
         empty = color_dir if not colors else root / "depth"
