@@ -11,7 +11,10 @@ random order (so file order says nothing about overlap):
   fragment moved by a seeded random rotation and translation;
 - real: fragments 0, 1, 4, 6, 7, 10 of 3DMatch's redkitchen from the pairs in --real
   (../shared/data/real_validation), in their own frames, their true poses chained from the
-  pairs' gt.txt over a maximum-overlap spanning tree and checked on the other pairs.
+  pairs' gt.txt over a maximum-overlap spanning tree and checked on the other pairs; and
+  "real redkitchen, moved": the same fragments each moved by a seeded random rotation and
+  translation, as the synthetic ones (3DMatch's own frames differ by at most 22 degrees
+  here; scans from several visits or a survey do not).
 
 Per set, each back-end and the truth (an oracle, not a back-end: the pipeline's global
 registration answers every pair with its true relative pose, patched in this process only)
@@ -280,9 +283,10 @@ def pose_error(estimate: np.ndarray, truth: np.ndarray, centre: np.ndarray) -> t
     return float(np.linalg.norm(moved[0] - moved[1])), rotation_error_degrees(estimate, truth)
 
 
-def make_real_set(work: Path, real: Path, seed: int) -> Path:
-    """The six real fragments as a set (built once under work/sets); prints how their true
-    poses were chained and how far the chain disagrees with the pairs outside the tree."""
+def make_real_sets(work: Path, real: Path, seed: int) -> list[Path]:
+    """The six real fragments as two sets, in their own frames and each moved into a random
+    frame (built once under work/sets); prints how their true poses were chained and how far
+    the chain disagrees with the pairs outside the tree."""
     points, motions, overlaps = read_real_fragments(real)
     checks = check_real_motions(points, motions)
     poses, tree = chain_real_poses(motions, overlaps)
@@ -296,16 +300,19 @@ def make_real_set(work: Path, real: Path, seed: int) -> Path:
           f"(world: fragment {REAL_FRAGMENTS[0]}); the {len(disagreement)} other pairs' gt.txt "
           f"agree within {max(d['metres'] for d in disagreement.values()):.1e} m and "
           f"{max(d['degrees'] for d in disagreement.values()):.1e} degrees", flush=True)
-    folder = work / "sets" / "real_redkitchen"
-    if not (folder / TRUTH_FILE).is_file():
-        clouds = [o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[i]))
-                  for i in REAL_FRAGMENTS]
-        write_set(folder, "real redkitchen", clouds, [poses[i] for i in REAL_FRAGMENTS],
-                  [f"{REAL_SCENE}/cloud_bin_{i}" for i in REAL_FRAGMENTS],
-                  {"pairs_by_band": band_counts(REAL_FRAGMENTS, overlaps),
-                   "chain": [f"{i}-{j}" for i, j in tree], "gt_checks": checks,
-                   "chain_disagreement": disagreement}, set_rng(seed, folder.name), move=False)
-    return folder
+    clouds = [o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[i])) for i in REAL_FRAGMENTS]
+    about = {"pairs_by_band": band_counts(REAL_FRAGMENTS, overlaps),
+             "chain": [f"{i}-{j}" for i, j in tree], "gt_checks": checks,
+             "chain_disagreement": disagreement}
+    folders = []
+    for name, move in (("real redkitchen", False), ("real redkitchen, moved", True)):
+        folder = work / "sets" / name.replace(",", "").replace(" ", "_")
+        if not (folder / TRUTH_FILE).is_file():
+            write_set(folder, name, clouds, [poses[i] for i in REAL_FRAGMENTS],
+                      [f"{REAL_SCENE}/cloud_bin_{i}" for i in REAL_FRAGMENTS], about,
+                      set_rng(seed, folder.name), move=move)
+        folders.append(folder)
+    return folders
 
 
 class TruthRegistration:
@@ -492,7 +499,7 @@ def benchmark_unordered(args: argparse.Namespace, config: dict) -> None:
     work = args.work / "unordered"
     folders = make_synthetic_sets(work, args.sequences, args.frames or 500, args.seed)
     if args.real.is_dir():
-        folders.insert(0, make_real_set(work, args.real, args.seed))
+        folders = make_real_sets(work, args.real, args.seed) + folders
     else:
         print(f"real set left out: {args.real} is not a folder", flush=True)
     results: dict[str, dict] = {}

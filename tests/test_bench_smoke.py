@@ -152,22 +152,24 @@ def test_loop_closure_speed_times_each_mode_on_the_same_pairs(one_real_pair, tmp
 
 def test_multiway_unordered_places_the_real_set_with_the_truth(tmp_path):
     real = require_shared("data", "real_validation")
-    # the real set only, at 10 cm voxels (the default 5 cm takes twice as long)
+    # the real sets only, at 10 cm voxels (the default 5 cm takes twice as long)
     out = run_bench("multiway.py", "--unordered", "--sequences", 0, "--real", real,
                     "--backends", "fpfh-ransac", "--config", json.dumps({"voxel_size": 0.1}),
                     "--work", tmp_path, "--markdown", "--output", tmp_path / "results.json")
     rows = table_rows(out, "| set | fragments | pairs >30 / 10-30 / <10 % | back-end |")
-    assert [row[:4] for row in rows] == [["real redkitchen", "6", "11 / 3 / 1", "truth (oracle)"],
-                                         ["real redkitchen", "6", "11 / 3 / 1", "fpfh-ransac"]]
+    assert [row[:4] for row in rows] == [
+        [name, "6", "11 / 3 / 1", backend] for name in ("real redkitchen", "real redkitchen, moved")
+        for backend in ("truth (oracle)", "fpfh-ransac")]
     for row in rows:
         within, wrong, seconds = (row[4].split(" of "), row[6].split(" / "), row[8].split(" / "))
         numbers(within + [row[5]] + wrong + [row[7]] + seconds)
     result = json.loads((tmp_path / "results.json").read_text())
     assert "oracle" in result["truth"]
+    for name in ("real redkitchen", "real redkitchen, moved"):
+        truth = result["sets"][name]["rows"]["truth (oracle)"]
+        assert truth["within_tolerance"] == truth["placed"] == 6      # the truth places them all
+        assert truth["not_placed"] == truth["wrong_edges_kept"] == 0
     entry = result["sets"]["real redkitchen"]
-    truth = entry["rows"]["truth (oracle)"]
-    assert truth["within_tolerance"] == truth["placed"] == 6          # the truth places them all
-    assert truth["not_placed"] == truth["wrong_edges_kept"] == 0
     assert {"ate_rmse", "wrong_edges_kept", "contradicted_wrong_edges_kept", "edges", "not_placed", "fragments_not_placed",
             "seconds", "registration_seconds"} <= set(entry["rows"]["fpfh-ransac"])
     assert entry["about"]["chain"] and len(entry["about"]["chain_disagreement"]) == 9
