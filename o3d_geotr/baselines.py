@@ -70,7 +70,8 @@ def registration_fgr(source: o3d.geometry.PointCloud, target: o3d.geometry.Point
 def registration_kiss_matcher(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud,
                               voxel_size: float = 0.05) -> reg.RegistrationResult:
     """KISS-Matcher (Lim et al., ICRA 2025: faster PFH, graph-theoretic outlier pruning, a
-    certifiable robust solver) with its own defaults at `voxel_size`; deterministic.
+    certifiable robust solver) with its own defaults at `voxel_size`. It takes no seed, and
+    its answers can differ between calls on the same clouds.
 
     An optional extra (`pip install kiss-matcher`). `fitness` / `inlier_rmse` are Open3D's
     evaluation at 1.5 x voxel, as the other back-ends report them; a solution the solver

@@ -177,8 +177,8 @@ def evaluate(pairs: list[GroundTruthPair], model, backends: tuple[str, ...],
              input_scale: float = 1.0) -> list[dict]:
     """One row per (pair, back-end, seed): `geotransformer` (`model` with `orientations`
     passes on the clouds scaled by `input_scale`, seed 0 only: one pass is deterministic),
-    `fpfh-ransac` (each seed; with its putative matches' IR), `kiss-matcher` (deterministic,
-    once)."""
+    `fpfh-ransac` (each seed; with its putative matches' IR), `kiss-matcher` (once: it takes
+    no seed)."""
     rows = []
     for pair in pairs:
         for backend in backends:
