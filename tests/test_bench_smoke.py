@@ -82,8 +82,11 @@ def test_accuracy_prints_stage_metrics_per_backend_and_band(one_real_pair, tmp_p
     for row in rows:
         numbers([cell for cell in row[3:] if cell != "-"])
     result = json.loads((tmp_path / "result.json").read_text())
-    assert set(result) == {"weights", "orientations", "table", "rows"}
+    assert set(result) == {"weights", "orientations", "input_scale", "table", "rows"}
     assert {row["backend"] for row in result["rows"]} == {"geotransformer", "fpfh-ransac"}
+    geotransformer = next(row for row in result["rows"] if row["backend"] == "geotransformer")
+    assert 0 <= geotransformer["IR_answer"] <= 1 and result["input_scale"] == 1.0
+    assert f"IR_answer {geotransformer['IR_answer']:.3f}" in out
 
 
 def test_fragment_resemblance_prints_one_row_per_set(one_real_pair):
