@@ -71,10 +71,12 @@ def _rebuild_sequence(root: Path, color_files: tuple[Path, ...], depth_files: tu
 
 @dataclass(frozen=True, eq=False)
 class FragmentSet:
-    """A validated folder of fragment point clouds (3DMatch layout)."""
+    """A validated folder of fragment point clouds (3DMatch layout), with the clouds as read
+    (their NaN/inf points dropped)."""
 
     root: Path
     files: tuple[Path, ...]
+    clouds: tuple[o3d.geometry.PointCloud, ...]
 
     def __len__(self) -> int:
         return len(self.files)
@@ -252,13 +254,9 @@ def discover_fragments(root: str | Path) -> FragmentSet:
         found = f"only {files[0]}" if files else "no *.ply file"
         raise ValueError(f"{root} holds {found}; multiway registration needs at least two "
                          "fragment point clouds")
-    # Before anything is written, a cut-short file or one without a finite point stops the
-    # run; the NaN points a file loses are named when the run reads it.
-    for path in files:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            read_fragment(path)
-    return FragmentSet(root, tuple(files))
+    # Read before anything is written: a cut-short file or one without a finite point stops
+    # the run, and the run uses these clouds.
+    return FragmentSet(root, tuple(files), tuple(read_fragment(path) for path in files))
 
 
 def discover_input(root: str | Path, config: ReconstructionConfig) -> RGBDSequence | FragmentSet:

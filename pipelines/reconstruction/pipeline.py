@@ -106,7 +106,8 @@ class _Run:
     @property
     def clouds(self) -> list[o3d.geometry.PointCloud]:
         if self._clouds is None:
-            self._clouds = [read_fragment(p) for p in self.fragment_paths]
+            self._clouds = (list(self.source.clouds) if isinstance(self.source, FragmentSet)
+                            else [read_fragment(p) for p in self.fragment_paths])
         return self._clouds
 
     @property
