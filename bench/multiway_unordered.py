@@ -305,8 +305,9 @@ def make_real_sets(work: Path, real: Path, seed: int) -> list[Path]:
              "chain": [f"{i}-{j}" for i, j in tree], "gt_checks": checks,
              "chain_disagreement": disagreement}
     folders = []
-    for name, move in (("real redkitchen", False), ("real redkitchen, moved", True)):
-        folder = work / "sets" / name.replace(",", "").replace(" ", "_")
+    for name, folder_name, move in (("real redkitchen", "real_redkitchen", False),
+                                    ("real redkitchen, moved", "real_redkitchen_moved", True)):
+        folder = work / "sets" / folder_name
         if not (folder / TRUTH_FILE).is_file():
             write_set(folder, name, clouds, [poses[i] for i in REAL_FRAGMENTS],
                       [f"{REAL_SCENE}/cloud_bin_{i}" for i in REAL_FRAGMENTS], about,

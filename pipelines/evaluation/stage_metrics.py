@@ -77,6 +77,13 @@ def motion_errors(estimate: np.ndarray, truth: np.ndarray, source: np.ndarray) -
             "RMSE": rmse, "RR": float(rmse < RR_RMSE)}
 
 
+def _network_units(motion: np.ndarray, input_scale: float) -> torch.Tensor:
+    """A motion in metres as the network sees it on clouds scaled by `input_scale`."""
+    scaled = torch.from_numpy(np.asarray(motion)).float()
+    scaled[:3, 3] *= input_scale
+    return scaled
+
+
 def geotransformer_metrics(model, pair: GroundTruthPair, seed: int = 0,
                            orientations: int = 1, input_scale: float = 1.0) -> dict:
     """Stage metrics of `model` (a loaded `GeoTransformerRegistration`): PIR and IR of its
@@ -94,12 +101,10 @@ def geotransformer_metrics(model, pair: GroundTruthPair, seed: int = 0,
     seconds = time.perf_counter() - start
     out, src_points, _ = model.network_output(pair.source, pair.target, seed=seed,
                                               scale=input_scale)
-    truth = torch.from_numpy(pair.transformation).float()
-    truth[:3, 3] *= input_scale                                      # network units
+    truth, answer = (_network_units(motion, input_scale)
+                     for motion in (pair.transformation, np.asarray(result.transformation)))
     corr = node_correspondences(out["ref"], out["src"], truth, model.cfg.matching_radius)
     stages = pair_metrics(out, truth, corr, torch.from_numpy(src_points))   # the trainer's PIR, IR
-    answer = torch.from_numpy(np.asarray(result.transformation)).float()
-    answer[:3, 3] *= input_scale
     agreeing = pair_metrics(out, answer, corr, torch.from_numpy(src_points))["IR"]
     errors = motion_errors(np.asarray(result.transformation), pair.transformation, pair.source)
     return {"PIR": stages["PIR"], "IR": stages["IR"], "IR_answer": agreeing, **errors,
