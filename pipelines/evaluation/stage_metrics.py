@@ -79,7 +79,7 @@ def motion_errors(estimate: np.ndarray, truth: np.ndarray, source: np.ndarray) -
 
 def _network_units(motion: np.ndarray, input_scale: float) -> torch.Tensor:
     """A motion in metres as the network sees it on clouds scaled by `input_scale`."""
-    scaled = torch.from_numpy(np.asarray(motion)).float()
+    scaled = torch.tensor(np.asarray(motion), dtype=torch.float32)
     scaled[:3, 3] *= input_scale
     return scaled
 
