@@ -27,6 +27,9 @@ run the same pipeline. Figures, with fragment errors measured at each fragment's
 - wrong edges kept: edges of the final pose graph whose relative pose is off the truth by
   more than the same tolerance, and of them those that the other edges contradict (right
   back-end answers that passed the weak-edge rule link its two fragments);
+- right pair answers: the back-end's answers (before ICP and the weak-edge rule) within the
+  same tolerance of the true relative pose, of all pairs of the set: how good the pairwise
+  registrations are, whatever the global solve then makes of them;
 - not placed: report.json's `fragments_not_placed`;
 - seconds: of the stages the back-end drives (registration, optimisation, refinement), and
   of the whole reconstruction (with the scene and its preview).
@@ -416,8 +419,11 @@ def evaluate_run(out: Path, report: dict, truth: TruthSet) -> dict[str, Any]:
             wrong.append({"source": s, "target": t, "cm": round(100 * metres, 1),
                           "degrees": round(degrees, 2),
                           "contradicted": right_edges_connect(candidates, truth, s, t)})
+    answers = registered["edges"]
+    right_answers = sum(is_right(np.asarray(e["transformation"]), truth, e["source"], e["target"])
+                        for e in answers)
     return {"fragments": len(truth.poses), "placed": len(fragments),
-            "within_tolerance": within,
+            "within_tolerance": within, "right_answers": right_answers, "pairs": len(answers),
             "ate_rmse": float(np.sqrt(np.mean([m ** 2 for m, _ in errors]))),
             "fragment_errors": [{"fragment": f, "cm": round(100 * m, 2), "degrees": round(d, 3)}
                                 for f, (m, d) in zip(fragments, errors)],
@@ -456,8 +462,9 @@ def markdown(results: dict[str, dict]) -> str:
     """One row per set and back-end."""
     lines = ["| set | fragments | pairs >30 / 10-30 / <10 % | back-end | placed within "
              f"{100 * PLACED_METRES:.0f} cm, {PLACED_DEGREES:.0f} deg | ATE (m) | wrong edges "
-             "kept / of them contradicted / edges | not placed | seconds (registration / all) |",
-             "|" + "---|" * 9]
+             "kept / of them contradicted / edges | right pair answers | not placed | seconds "
+             "(registration / all) |",
+             "|" + "---|" * 10]
     for name, entry in results.items():
         bands = " / ".join(map(str, entry["about"]["pairs_by_band"]))
         for backend, row in entry["rows"].items():
@@ -465,12 +472,12 @@ def markdown(results: dict[str, dict]) -> str:
             if "unavailable" in row or "failed" in row:
                 reason = (f"unavailable: {row['unavailable']}" if "unavailable" in row
                           else f"failed: {row['failed'].split(';')[0]}")
-                lines.append(f"{head} {reason} |" + " |" * 4)
+                lines.append(f"{head} {reason} |" + " |" * 5)
                 continue
             lines.append(f"{head} {row['within_tolerance']} of {row['fragments']} | "
                          f"{row['ate_rmse']:.3f} | {row['wrong_edges_kept']} / "
                          f"{row['contradicted_wrong_edges_kept']} / {row['edges']} | "
-                         f"{row['not_placed']} | {row['registration_seconds']:.1f} / "
+                         f"{row['right_answers']} of {row['pairs']} | {row['not_placed']} | {row['registration_seconds']:.1f} / "
                          f"{row['seconds']:.1f} |")
     return "\n".join(lines)
 

@@ -164,14 +164,16 @@ def test_multiway_unordered_places_the_real_set_with_the_truth(tmp_path):
         [name, "6", "11 / 3 / 1", backend] for name in ("real redkitchen", "real redkitchen, moved")
         for backend in ("truth (oracle)", "fpfh-ransac")]
     for row in rows:
-        within, wrong, seconds = (row[4].split(" of "), row[6].split(" / "), row[8].split(" / "))
-        numbers(within + [row[5]] + wrong + [row[7]] + seconds)
+        within, wrong, right, seconds = (row[4].split(" of "), row[6].split(" / "),
+                                         row[7].split(" of "), row[9].split(" / "))
+        numbers(within + [row[5]] + wrong + right + [row[8]] + seconds)
     result = json.loads((tmp_path / "results.json").read_text())
     assert "oracle" in result["truth"]
     for name in ("real redkitchen", "real redkitchen, moved"):
         truth = result["sets"][name]["rows"]["truth (oracle)"]
         assert truth["within_tolerance"] == truth["placed"] == 6      # the truth places them all
         assert truth["not_placed"] == truth["wrong_edges_kept"] == 0
+        assert truth["right_answers"] == truth["pairs"] == 15           # the oracle answers every pair
     entry = result["sets"]["real redkitchen"]
     assert {"ate_rmse", "wrong_edges_kept", "contradicted_wrong_edges_kept", "edges", "not_placed", "fragments_not_placed",
             "seconds", "registration_seconds"} <= set(entry["rows"]["fpfh-ransac"])

@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from o3d_geotr.registration.lgr import LGRConfig, refine_transforms, verified_transform
 from o3d_geotr.registration.procrustes import apply_transform
-from o3d_geotr.registration.verification import OccupancyGrid, even_sample, near_shares
+from o3d_geotr.registration.verification import OccupancyGrid, even_sample, icp_refined, near_shares
 
 
 def _transforms(count: int, seed: int, degrees: float, metres: float) -> torch.Tensor:
@@ -112,3 +112,29 @@ def test_verification_prefers_the_hypothesis_the_clouds_bear_out():
     ref_many = torch.cat([ref_corr, target[slid_corr]])
     src_many = torch.cat([src_corr, apply_transform(target[slid_corr], torch.linalg.inv(slid))])
     assert torch.equal(_verify(slid, hypotheses, target, source, ref_many, src_many, cfg), slid)
+
+
+def test_icp_refines_candidates_near_the_truth_onto_it():
+    """Candidates 3 degrees and 10 cm off a room corner's true alignment end within 5 mm and
+    0.3 degrees of it after `icp_refined` (point-to-plane ICP of a 512-point source sample),
+    and the verification, given such an answer and correspondences that agree with it
+    exactly (so LGR's own refinement keeps it where it is), returns it refined."""
+    target = _room(10)
+    truth = _transforms(1, 11, 20.0, 0.5)[0]
+    source = apply_transform(target, torch.linalg.inv(truth))
+    starts = _transforms(3, 12, 3.0, 0.1) @ truth
+    cfg = dataclasses.replace(LGRConfig(acceptance_radius=0.2), verify_candidates=2,
+                              verify_icp_iterations=15, verify_icp_radius=0.15)
+    refined = icp_refined(starts, target, even_sample(source, cfg.verify_points), cfg)
+    for estimate in refined:
+        turn = estimate[:3, :3] @ truth[:3, :3].T
+        degrees = torch.rad2deg(torch.arccos(((turn.trace() - 1) / 2).clamp(-1, 1)))
+        assert float(degrees) < 0.3
+        assert float(torch.linalg.norm(estimate[:3, 3] - truth[:3, 3])) < 0.005
+    ref_corr = target[:500]
+    src_corr = apply_transform(ref_corr, torch.linalg.inv(starts[0]))
+    chosen = _verify(starts[0], starts[1:], target, source, ref_corr, src_corr, cfg)
+    torch.testing.assert_close(chosen, truth, rtol=0, atol=5e-3)
+    unrefined = _verify(starts[0], starts[1:], target, source, ref_corr, src_corr,
+                        dataclasses.replace(cfg, verify_icp_iterations=0))
+    assert float(torch.linalg.norm(unrefined[:3, 3] - truth[:3, 3])) > 0.05

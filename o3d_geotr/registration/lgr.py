@@ -9,7 +9,7 @@ import torch
 
 from ..matching.optimal_transport import INF, masked_exp, valid_first
 from .procrustes import apply_transform, weighted_procrustes
-from .verification import even_sample, overlap_candidates, verified_choice
+from .verification import even_sample, icp_refined, overlap_candidates, verified_choice
 
 # Residual entries verified at once: about 1 MB of float32 residual vectors (H x C x 3),
 # 2 MB of float64 squared residuals (H x C).
@@ -31,13 +31,17 @@ class LGRConfig:
     # many local hypotheses, chosen on an occupancy grid of cells verify_cell grown by
     # verify_dilation cells, refined and judged with LGR's answer by the share of
     # verify_points source points within verify_radius of the target (network units), among
-    # those that keep verify_support of the correspondences LGR's answer keeps.
+    # those that keep verify_support of the correspondences LGR's answer keeps; with
+    # verify_icp_iterations (0: off), each candidate is first refined by point-to-plane ICP
+    # of those source points within verify_icp_radius, then half of it.
     verify_candidates: int = 0
     verify_cell: float = 0.1
     verify_dilation: int = 1
     verify_radius: float = 0.05
     verify_points: int = 512
     verify_support: float = 0.5
+    verify_icp_iterations: int = 0
+    verify_icp_radius: float = 0.15
 
 
 def correspondence_matrix(score_mat: torch.Tensor, ref_masks: torch.Tensor, src_masks: torch.Tensor,
@@ -186,12 +190,14 @@ def refine_transforms(ref_points: torch.Tensor, src_points: torch.Tensor, scores
 def verified_transform(transform: torch.Tensor, hypotheses: torch.Tensor, ref_points: torch.Tensor,
                        src_points: torch.Tensor, scores: torch.Tensor, ref_cloud: torch.Tensor,
                        src_cloud: torch.Tensor, cfg: LGRConfig) -> torch.Tensor:
-    """LGR's refined `transform`, or the local hypothesis, refined as it is, that the clouds
-    bear out better (`verification`); `ref_points` / `src_points` / `scores`: the
-    correspondences LGR verifies on."""
+    """LGR's refined `transform`, or the local hypothesis, refined as it is (and by ICP with
+    `cfg.verify_icp_iterations`), that the clouds bear out better (`verification`);
+    `ref_points` / `src_points` / `scores`: the correspondences LGR verifies on."""
     sample = even_sample(src_cloud, cfg.verify_points)
     chosen = hypotheses[overlap_candidates(hypotheses, ref_cloud, sample, cfg)]
     candidates = torch.cat([transform[None], refine_transforms(ref_points, src_points, scores, chosen, cfg)])
+    if cfg.verify_icp_iterations:
+        candidates = icp_refined(candidates, ref_cloud, sample, cfg)
     support = inlier_counts(ref_points, src_points, candidates, cfg.acceptance_radius)
     return candidates[verified_choice(candidates, support, ref_cloud, sample, cfg)]
 

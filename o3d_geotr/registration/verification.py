@@ -10,7 +10,10 @@ and among them and LGR's answer the one whose sampled source points lie within
 `verify_radius` of a target point most often wins, LGR's answer on ties. A candidate must
 keep at least `verify_support` of the correspondences that LGR's answer keeps: at low
 overlap a wrong alignment can cover more of the target than the right one, and the matches
-say so.
+say so. With `verify_icp_iterations`, every candidate is first refined by point-to-plane ICP
+of the source sample onto the target: a hypothesis a few degrees off the right alignment puts
+few points within `verify_radius` until it is refined, so unrefined it can lose to a wrong
+one that happens to lie closer.
 """
 from __future__ import annotations
 
@@ -84,6 +87,28 @@ def overlap_candidates(hypotheses: torch.Tensor, ref_cloud: torch.Tensor, sample
     shares = grid.shares(sample, hypotheses).cpu().numpy()
     order = np.argsort(-shares, kind="stable")[:cfg.verify_candidates]
     return torch.from_numpy(order.copy()).to(hypotheses.device)
+
+
+def icp_refined(candidates: torch.Tensor, target: torch.Tensor, sample: torch.Tensor,
+                cfg: LGRConfig) -> torch.Tensor:
+    """Each of `candidates` (H, 4, 4) refined by point-to-plane ICP of the source `sample`
+    onto `target`: `cfg.verify_icp_iterations` iterations within `cfg.verify_icp_radius`,
+    then as many within half of it (target normals from neighbours within the radius)."""
+    import open3d as o3d  # here, not at the top: training imports LGR on machines without Open3D
+    reg = o3d.pipelines.registration
+    target_cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(target.double().cpu().numpy()))
+    target_cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=cfg.verify_icp_radius,
+                                                                       max_nn=30))
+    source_cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sample.double().cpu().numpy()))
+    criteria = reg.ICPConvergenceCriteria(max_iteration=cfg.verify_icp_iterations)
+    refined = []
+    for transform in candidates.double().cpu().numpy():
+        for radius in (cfg.verify_icp_radius, cfg.verify_icp_radius / 2):
+            transform = reg.registration_icp(source_cloud, target_cloud, radius, transform,
+                                             reg.TransformationEstimationPointToPlane(),
+                                             criteria).transformation
+        refined.append(transform)
+    return torch.tensor(np.array(refined), dtype=candidates.dtype, device=candidates.device)
 
 
 def verified_choice(candidates: torch.Tensor, support: torch.Tensor, ref_cloud: torch.Tensor,
