@@ -477,8 +477,8 @@ def markdown(results: dict[str, dict]) -> str:
             lines.append(f"{head} {row['within_tolerance']} of {row['fragments']} | "
                          f"{row['ate_rmse']:.3f} | {row['wrong_edges_kept']} / "
                          f"{row['contradicted_wrong_edges_kept']} / {row['edges']} | "
-                         f"{row['right_answers']} of {row['pairs']} | {row['not_placed']} | {row['registration_seconds']:.1f} / "
-                         f"{row['seconds']:.1f} |")
+                         f"{row['right_answers']} of {row['pairs']} | {row['not_placed']} | "
+                         f"{row['registration_seconds']:.1f} / {row['seconds']:.1f} |")
     return "\n".join(lines)
 
 

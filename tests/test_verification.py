@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 from o3d_geotr.registration.lgr import LGRConfig, refine_transforms, verified_transform
 from o3d_geotr.registration.procrustes import apply_transform
 from o3d_geotr.registration.verification import OccupancyGrid, even_sample, icp_refined, near_shares
+from pipelines.evaluation.motion_errors import rotation_error_degrees
 
 
 def _transforms(count: int, seed: int, degrees: float, metres: float) -> torch.Tensor:
@@ -127,9 +128,7 @@ def test_icp_refines_candidates_near_the_truth_onto_it():
                               verify_icp_iterations=15, verify_icp_radius=0.15)
     refined = icp_refined(starts, target, even_sample(source, cfg.verify_points), cfg)
     for estimate in refined:
-        turn = estimate[:3, :3] @ truth[:3, :3].T
-        degrees = torch.rad2deg(torch.arccos(((turn.trace() - 1) / 2).clamp(-1, 1)))
-        assert float(degrees) < 0.3
+        assert rotation_error_degrees(estimate.double().numpy(), truth.double().numpy()) < 0.3
         assert float(torch.linalg.norm(estimate[:3, 3] - truth[:3, 3])) < 0.005
     ref_corr = target[:500]
     src_corr = apply_transform(ref_corr, torch.linalg.inv(starts[0]))
