@@ -320,15 +320,16 @@ def make_real_sets(work: Path, real: Path, seed: int) -> list[Path]:
 
 
 class TruthRegistration:
-    """Stands in for `register_global`: the true motion of whichever two fragments of the
-    set it is given (recognised by their points), counting its calls."""
+    """Stands in for `register_global_with_confidence`: the true motion of whichever two
+    fragments of the set it is given (recognised by their points), with no confidence of its
+    own (as the classical back-ends), counting its calls."""
 
     def __init__(self, truth: TruthSet):
         self.truth, self.calls = truth, 0
 
     def __call__(self, backend: str, source: o3d.geometry.PointCloud,
                  target: o3d.geometry.PointCloud, config: Any
-                 ) -> o3d.pipelines.registration.RegistrationResult:
+                 ) -> tuple[o3d.pipelines.registration.RegistrationResult, dict]:
         """The result the back-end would return if it were always right."""
         try:
             s, t = (self.truth.fingerprints[points_digest(c)] for c in (source, target))
@@ -338,7 +339,7 @@ class TruthRegistration:
         self.calls += 1
         result = o3d.pipelines.registration.RegistrationResult()
         result.transformation, result.fitness = self.truth.relative(s, t), 1.0
-        return result
+        return result, {}
 
 
 @contextlib.contextmanager
@@ -349,7 +350,7 @@ def registration_by(backend: str, truth: TruthSet) -> Iterator[TruthRegistration
         yield None
         return
     oracle = TruthRegistration(truth)
-    with mock.patch.object(registration, "register_global", oracle):
+    with mock.patch.object(registration, "register_global_with_confidence", oracle):
         yield oracle
 
 
@@ -427,6 +428,8 @@ def evaluate_run(out: Path, report: dict, truth: TruthSet) -> dict[str, Any]:
             "ate_rmse": float(np.sqrt(np.mean([m ** 2 for m, _ in errors]))),
             "fragment_errors": [{"fragment": f, "cm": round(100 * m, 2), "degrees": round(d, 3)}
                                 for f, (m, d) in zip(fragments, errors)],
+            "poses": {str(f): np.asarray(n.pose).round(6).tolist()
+                      for f, n in zip(fragments, graph.nodes)},
             "edges": len(graph.edges), "wrong_edges_kept": len(wrong), "wrong_edges": wrong,
             "contradicted_wrong_edges_kept": sum(w["contradicted"] for w in wrong),
             "not_placed": len(registered["fragments_not_placed"]),
@@ -452,7 +455,7 @@ def run_on_set(truth: TruthSet, backend: str, config: dict, work: Path) -> dict[
     seconds = time.perf_counter() - start
     if oracle is not None and oracle.calls == 0:
         raise RuntimeError("the truth back-end was never asked: the pipeline no longer calls "
-                           "registration.register_global; update registration_by")
+                           "registration.register_global_with_confidence; update registration_by")
     stages = report["stages"]
     return {**evaluate_run(out, report, truth), "seconds": seconds,
             "registration_seconds": sum(stages[s]["seconds"] for s in REGISTRATION_STAGES)}
@@ -482,9 +485,24 @@ def markdown(results: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
+def common_ate(first: dict, second: dict, truth: TruthSet) -> tuple[int, float, float]:
+    """The fragments two runs both place, and each run's ATE (m) over just those, under its
+    alignment to the truth fitted on just those (`best_alignment`)."""
+    common = sorted(set(first["poses"]) & set(second["poses"]), key=int)
+    if not common:
+        return 0, float("nan"), float("nan")
+    ates = []
+    for row in (first, second):
+        errors, _ = best_alignment([np.array(row["poses"][f]) for f in common], truth,
+                                   [int(f) for f in common])
+        ates.append(float(np.sqrt(np.mean([m ** 2 for m, _ in errors]))))
+    return len(common), ates[0], ates[1]
+
+
 def verdicts(results: dict[str, dict]) -> list[str]:
     """Per set: does geotransformer place at least as many fragments within tolerance as
-    each classical back-end that has a result?"""
+    each classical back-end that has a result, and at what ATE over the fragments both place
+    (`common_ate`)?"""
     lines = []
     for name, entry in results.items():
         rows = entry["rows"]
@@ -496,9 +514,12 @@ def verdicts(results: dict[str, dict]) -> list[str]:
                   for b, r in rows.items() if b not in ("geotransformer", TRUTH)}
         verdict = ("at least as many as" if all(learned >= n for n in others.values()
                                                 if isinstance(n, int)) else "FEWER than")
+        shared = [f"{backend} {ours:.3f} against {theirs:.3f} over the {both} both place"
+                  for backend, (both, ours, theirs) in entry.get("common_ate", {}).items()]
         lines.append(f"{name}: geotransformer places {learned} within tolerance, {verdict} "
                      f"{', '.join(f'{b} {n}' for b, n in others.items())} "
-                     f"(truth: {rows[TRUTH].get('within_tolerance', 'failed')})")
+                     f"(truth: {rows[TRUTH].get('within_tolerance', 'failed')})"
+                     + (f"; ATE (m): {'; '.join(shared)}" if shared else ""))
     return lines
 
 
@@ -520,7 +541,12 @@ def benchmark_unordered(args: argparse.Namespace, config: dict) -> None:
                              else run_on_set(truth, backend, config, work))
             print(f"{truth.name} {backend}: {rows[backend].get('within_tolerance', '-')} of "
                   f"{len(truth.poses)} within tolerance", flush=True)
-        results[truth.name] = {"folder": str(folder), "about": truth.about, "rows": rows}
+        results[truth.name] = {"folder": str(folder), "about": truth.about, "rows": rows,
+                               "common_ate": {
+                                   backend: common_ate(rows["geotransformer"], row, truth)
+                                   for backend, row in rows.items()
+                                   if backend not in ("geotransformer", TRUTH)
+                                   and "poses" in row and "poses" in rows.get("geotransformer", {})}}
     output = {"truth": TRUTH_NOTE, "tolerance": {"metres": PLACED_METRES,
                                                  "degrees": PLACED_DEGREES}, "sets": results}
     print(markdown(results) if args.markdown else json.dumps(output, indent=1))

@@ -6,8 +6,18 @@
 The registration API (`o3d_geotr.api`, which needs Open3D) loads when one of its names is
 first used, so the model and its training also import where Open3D is not installed (an
 accelerator image).
+
+MKL's matrix products split their sums across threads differently on some CPUs (AVX-512), so
+the same pair gave answers 1e-7 apart at one and two threads; MKL's strict conditional
+numerical reproducibility (`MKL_CBWR`, set here unless the caller set it) makes them
+bit-identical at no measured cost (`tests/test_budgets.py`). MKL reads it at its first
+product: importing torch before o3d_geotr is fine, running torch products before it is not.
 """
-from .config import CONFIGS, GeoTransformerConfig, get_config
+import os
+
+os.environ.setdefault("MKL_CBWR", "AUTO,STRICT")
+
+from .config import CONFIGS, GeoTransformerConfig, get_config  # noqa: E402
 
 _API_NAMES = ("Correspondences", "GeoTransformerRegistration", "evaluate", "get_information_matrix",
               "load_model", "registration_geotransformer")

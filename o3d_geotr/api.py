@@ -26,6 +26,7 @@ from .inputs import (NetworkClouds, as_points, budget_notice, check_not_empty, d
                      extent, finite_cloud, fit_budgets, scale_notice, warn_if_wrong_units)
 from .model import GeoTransformer
 from .ops.pyramid import calibrate_neighbor_limits
+from .registration.lgr import inliers
 from .registration.orientations import apply_motion, motions_about_centroid, overlap_shares
 from .registration.procrustes import weighted_procrustes
 from .registration.ransac import ransac_correspondences
@@ -54,9 +55,15 @@ class Correspondences:
     scores: np.ndarray                 # (C,) matching confidence
     transformation: np.ndarray         # (4, 4) source -> target, from the chosen estimation
     timings: dict = field(default_factory=dict)   # seconds per step
-    counts: dict = field(default_factory=dict)    # points / superpoints seen, network passes run
+    # points / superpoints seen, network passes run, and the correspondences within LGR's
+    # acceptance radius under the answer (lgr_inliers; lgr_inlier_score: their scores' sum)
+    counts: dict = field(default_factory=dict)
     network_voxel_size: float | None = None       # caller units; None: points as given
     threads: int | None = None                    # torch threads the call ran with
+    # The verification's doubt about the answer (`registration.verification.ambiguity`): the
+    # best distinct rival alignment's near share over the answer's; 0 = unique, 1 = as good
+    # a rival; None where the model's LGR runs without the verification.
+    ambiguity: float | None = None
     clouds: tuple[_Cloud, _Cloud] | None = field(default=None, repr=False, compare=False)
 
     @functools.cached_property
@@ -104,6 +111,7 @@ class _Pass(NamedTuple):
     scores: np.ndarray
     transformation: np.ndarray
     counts: dict
+    ambiguity: float | None
 
 
 def _budget(value, model_value: int | None, name: str) -> int | None:
@@ -270,6 +278,7 @@ class GeoTransformerRegistration:
         return Correspondences(src_pts, ref_pts, scores, transform, timings,
                                {**best.counts, "passes": len(passes)},
                                inputs.voxel_size, torch.get_num_threads(),
+                               best.ambiguity if estimation == "lgr" else None,
                                (inputs.source, inputs.target))
 
     def _forward(self, src_points: np.ndarray, ref_points: np.ndarray, timings: dict):
@@ -307,11 +316,15 @@ class GeoTransformerRegistration:
         back = np.linalg.inv(motion)
         src_pts = apply_motion(out["src_corr_points"].double().cpu().numpy(), back)
         transform = out["estimated_transform"].double().cpu().numpy() @ motion
+        agree = inliers(out["ref_corr_points"], out["src_corr_points"], out["estimated_transform"],
+                        self.cfg.lgr.acceptance_radius)
         counts = {"source_points": len(src_points), "target_points": len(ref_points),
                   "source_superpoints": int(pyramid.lengths[-1][1]),
-                  "target_superpoints": int(pyramid.lengths[-1][0])}
+                  "target_superpoints": int(pyramid.lengths[-1][0]),
+                  "lgr_inliers": int(agree.sum()),
+                  "lgr_inlier_score": round(float(out["corr_scores"][agree].sum()), 6)}
         return _Pass(src_pts, out["ref_corr_points"].double().cpu().numpy(),
-                     out["corr_scores"].double().cpu().numpy(), transform, counts)
+                     out["corr_scores"].double().cpu().numpy(), transform, counts, out["ambiguity"])
 
     def register_with_details(self, source, target, voxel_size: float | str | None = MODEL_VOXEL,
                               max_correspondence_distance: float | None = None, **kwargs

@@ -108,13 +108,13 @@ class GeoTransformer(nn.Module):
         scores = torch.einsum("bnd,bmd->bnm", ref_feats, src_feats) / ref_feats.shape[-1] ** 0.5
         scores = self.optimal_transport(scores, ref_masks, src_masks)
         lgr_scores = scores if self.cfg.lgr.use_dustbin else scores[:, :-1, :-1]
-        ref_corr, src_corr, corr_scores, transform = local_to_global_registration(
+        ref_corr, src_corr, corr_scores, transform, doubt = local_to_global_registration(
             ref_pts, src_pts, ref_masks, src_masks, lgr_scores, node_scores, self.cfg.lgr,
             enc["ref_points"], enc["src_points"])
         return {"matching_scores": scores, "ref_node_corr_knn_indices": ref_idx,
                 "src_node_corr_knn_indices": src_idx, "ref_corr_points": ref_corr,
                 "src_corr_points": src_corr, "corr_scores": corr_scores,
-                "estimated_transform": transform}
+                "estimated_transform": transform, "ambiguity": doubt}
 
     def forward(self, pyramid: PointPyramid) -> dict:
         enc = self.encode(pyramid)

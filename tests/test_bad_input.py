@@ -54,7 +54,10 @@ def test_nan_points_leave_the_evaluation_to_the_finite_points(golden_model, pair
         result = o3d_geotr.registration_geotransformer(src, ref, model=golden_model)
     np.testing.assert_array_equal(result.transformation, expected.transformation)
     assert len(expected.correspondence_set) > 20          # something to compare
-    assert result.fitness == expected.fitness and result.inlier_rmse == expected.inlier_rmse
+    # Open3D sums the RMSE over its OpenMP threads, and a run of the whole suite has given
+    # answers one bit apart: the same to 1e-12.
+    assert result.fitness == expected.fitness
+    assert result.inlier_rmse == pytest.approx(expected.inlier_rmse, rel=1e-12)
     pairs, clean_pairs = np.asarray(result.correspondence_set), np.asarray(expected.correspondence_set)
     np.testing.assert_array_equal(pairs, np.stack([src_rows[clean_pairs[:, 0]],
                                                    ref_rows[clean_pairs[:, 1]]], axis=1))

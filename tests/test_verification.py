@@ -9,8 +9,10 @@ from scipy.spatial.transform import Rotation
 
 from o3d_geotr.registration.lgr import LGRConfig, refine_transforms, verified_transform
 from o3d_geotr.registration.procrustes import apply_transform
-from o3d_geotr.registration.verification import OccupancyGrid, even_sample, icp_refined, near_shares
+from o3d_geotr.registration.verification import (OccupancyGrid, even_sample, icp_refined, motion_distance,
+                                                  near_shares)
 from pipelines.evaluation.motion_errors import rotation_error_degrees
+from pipelines.reconstruction.consistency import deviation
 
 
 def _transforms(count: int, seed: int, degrees: float, metres: float) -> torch.Tensor:
@@ -83,9 +85,13 @@ def test_near_shares_count_points_within_the_radius():
                                (distances < 0.05).double().mean(dim=1).numpy())
 
 
-def _verify(lgr_answer, hypotheses, target, source, ref_corr, src_corr, cfg):
+def _verify_with_ambiguity(lgr_answer, hypotheses, target, source, ref_corr, src_corr, cfg):
     return verified_transform(lgr_answer, hypotheses, ref_corr, src_corr, torch.ones(len(ref_corr)),
                               target, source, cfg)
+
+
+def _verify(lgr_answer, hypotheses, target, source, ref_corr, src_corr, cfg):
+    return _verify_with_ambiguity(lgr_answer, hypotheses, target, source, ref_corr, src_corr, cfg)[0]
 
 
 def test_verification_prefers_the_hypothesis_the_clouds_bear_out():
@@ -137,3 +143,51 @@ def test_icp_refines_candidates_near_the_truth_onto_it():
     unrefined = _verify(starts[0], starts[1:], target, source, ref_corr, src_corr,
                         dataclasses.replace(cfg, verify_icp_iterations=0))
     assert float(torch.linalg.norm(unrefined[:3, 3] - truth[:3, 3])) > 0.05
+
+
+def test_motion_distance_is_the_consensus_deviation():
+    """The verification measures how far apart two alignments are as the multiway consensus
+    measures edges: checked on random motions (float32 rotations, so the two arccos of
+    cosines summed in another order differ by ~1e-7)."""
+    motions = _transforms(12, 13, 90.0, 1.0).double()
+    centre = torch.tensor([1.5, -0.4, 2.0], dtype=torch.float64)
+    expected = [deviation(m.numpy(), motions[0].numpy(), centre.numpy()) for m in motions]
+    np.testing.assert_allclose(motion_distance(motions, motions[0], centre).numpy(), expected,
+                               rtol=0, atol=1e-6)
+
+
+def _corridor(seed: int, count: int = 3000) -> torch.Tensor:
+    """Floor and side walls of a 6 x 2 x 2.5 m corridor centred on the origin: the same under
+    a half turn about the vertical axis."""
+    rng = np.random.default_rng(seed)
+    floor = np.c_[rng.uniform(-3, 3, count), rng.uniform(-1, 1, count), np.zeros(count)]
+    side = np.c_[rng.uniform(-3, 3, count), np.full(count, 1.0), rng.uniform(0, 2.5, count)]
+    half = np.r_[floor, side]
+    return torch.from_numpy(np.r_[half, half * [-1, -1, 1]]).float()
+
+
+def test_ambiguity_tells_a_unique_answer_from_a_guess_between_two():
+    """In a room corner the right answer has no rival that the clouds bear out (ambiguity
+    below 0.3); in a corridor alike at both ends the half-turned alignment puts as much of
+    the source onto the target (ambiguity 1), whichever of the two is chosen."""
+    cfg = dataclasses.replace(LGRConfig(acceptance_radius=0.2), verify_candidates=4)
+    target = _room(14)
+    truth = _transforms(1, 15, 20.0, 0.5)[0]
+    source = apply_transform(target, torch.linalg.inv(truth))
+    hypotheses = _transforms(40, 16, 60.0, 1.0)
+    ref_corr = target[:400]
+    src_corr = apply_transform(ref_corr, torch.linalg.inv(truth))
+    chosen, doubt = _verify_with_ambiguity(truth, hypotheses, target, source, ref_corr, src_corr, cfg)
+    assert torch.equal(chosen, truth) and doubt < 0.3
+
+    target = _corridor(17)
+    source = apply_transform(target, torch.linalg.inv(truth))
+    turn = torch.diag(torch.tensor([-1.0, -1.0, 1.0, 1.0]))
+    flipped = turn @ truth          # then the half turn about the corridor's axis
+    pick = torch.randperm(len(target), generator=torch.Generator().manual_seed(18))[:400]
+    ref_corr = torch.cat([target[pick[:200]], target[pick[200:]]])
+    src_corr = torch.cat([apply_transform(target[pick[:200]], torch.linalg.inv(truth)),
+                          apply_transform(target[pick[200:]], torch.linalg.inv(flipped))])
+    hypotheses = torch.cat([_transforms(20, 19, 60.0, 1.0), flipped[None]])
+    chosen, doubt = _verify_with_ambiguity(truth, hypotheses, target, source, ref_corr, src_corr, cfg)
+    assert doubt > 0.95

@@ -9,7 +9,8 @@ import torch
 
 from ..matching.optimal_transport import INF, masked_exp, valid_first
 from .procrustes import apply_transform, weighted_procrustes
-from .verification import even_sample, icp_refined, overlap_candidates, verified_choice
+from .verification import (ambiguity, even_sample, icp_refined, near_shares, overlap_candidates,
+                           supported, verified_choice)
 
 # Residual entries verified at once: about 1 MB of float32 residual vectors (H x C x 3),
 # 2 MB of float64 squared residuals (H x C).
@@ -33,7 +34,8 @@ class LGRConfig:
     # verify_points source points within verify_radius of the target (network units), among
     # those that keep verify_support of the correspondences LGR's answer keeps; with
     # verify_icp_iterations (0: off), each candidate is first refined by point-to-plane ICP
-    # of those source points within verify_icp_radius, then half of it.
+    # of those source points within verify_icp_radius, then half of it. The answer's
+    # ambiguity counts as rivals the candidates more than ambiguity_distance from it.
     verify_candidates: int = 0
     verify_cell: float = 0.1
     verify_dilation: int = 1
@@ -42,6 +44,7 @@ class LGRConfig:
     verify_support: float = 0.5
     verify_icp_iterations: int = 0
     verify_icp_radius: float = 0.15
+    ambiguity_distance: float = 0.25
 
 
 def correspondence_matrix(score_mat: torch.Tensor, ref_masks: torch.Tensor, src_masks: torch.Tensor,
@@ -189,17 +192,20 @@ def refine_transforms(ref_points: torch.Tensor, src_points: torch.Tensor, scores
 
 def verified_transform(transform: torch.Tensor, hypotheses: torch.Tensor, ref_points: torch.Tensor,
                        src_points: torch.Tensor, scores: torch.Tensor, ref_cloud: torch.Tensor,
-                       src_cloud: torch.Tensor, cfg: LGRConfig) -> torch.Tensor:
+                       src_cloud: torch.Tensor, cfg: LGRConfig) -> tuple[torch.Tensor, float]:
     """LGR's refined `transform`, or the local hypothesis, refined as it is (and by ICP with
-    `cfg.verify_icp_iterations`), that the clouds bear out better (`verification`);
-    `ref_points` / `src_points` / `scores`: the correspondences LGR verifies on."""
+    `cfg.verify_icp_iterations`), that the clouds bear out better (`verification`), with the
+    answer's `verification.ambiguity`; `ref_points` / `src_points` / `scores`: the
+    correspondences LGR verifies on."""
     sample = even_sample(src_cloud, cfg.verify_points)
     chosen = hypotheses[overlap_candidates(hypotheses, ref_cloud, sample, cfg)]
     candidates = torch.cat([transform[None], refine_transforms(ref_points, src_points, scores, chosen, cfg)])
     if cfg.verify_icp_iterations:
         candidates = icp_refined(candidates, ref_cloud, sample, cfg)
     support = inlier_counts(ref_points, src_points, candidates, cfg.acceptance_radius)
-    return candidates[verified_choice(candidates, support, ref_cloud, sample, cfg)]
+    shares, allowed = near_shares(ref_cloud, sample, candidates, cfg.verify_radius), supported(support, cfg)
+    choice = verified_choice(shares, allowed)
+    return candidates[choice], ambiguity(candidates, shares, allowed, choice, sample, cfg)
 
 
 def local_to_global_registration(ref_knn_points: torch.Tensor, src_knn_points: torch.Tensor,
@@ -208,8 +214,10 @@ def local_to_global_registration(ref_knn_points: torch.Tensor, src_knn_points: t
                                  cfg: LGRConfig, ref_cloud: torch.Tensor | None = None,
                                  src_cloud: torch.Tensor | None = None):
     """Patch points (B, K, 3), masks (B, K), log-assignment (B, K, K) (dustbin removed unless
-    cfg.use_dustbin) -> (ref_corr_points, src_corr_points, corr_scores, transform 4x4).
-    `ref_cloud` / `src_cloud`: the clouds the network saw, for `cfg.verify_candidates`."""
+    cfg.use_dustbin) -> (ref_corr_points, src_corr_points, corr_scores, transform 4x4,
+    ambiguity). `ref_cloud` / `src_cloud`: the clouds the network saw, for
+    `cfg.verify_candidates`; ambiguity: `verification.ambiguity` of the verified answer, None
+    without the verification."""
     # Masked entries hold -1e12 (exp: exactly 0).
     score_mat = masked_exp(matching_scores, matching_scores > -INF / 2, 0.0)
     corr_mat = correspondence_matrix(score_mat, ref_knn_masks, src_knn_masks, cfg)
@@ -220,7 +228,7 @@ def local_to_global_registration(ref_knn_points: torch.Tensor, src_knn_points: t
     ref_corr, src_corr = ref_knn_points[patch, ref_i], src_knn_points[patch, src_i]
     corr_scores = score_mat[patch, ref_i, src_i]
     if len(corr_scores) == 0:
-        return ref_corr, src_corr, corr_scores, torch.eye(4, dtype=ref_corr.dtype, device=ref_corr.device)
+        return ref_corr, src_corr, corr_scores, torch.eye(4, dtype=ref_corr.dtype, device=ref_corr.device), None
 
     ver_ref, ver_src, ver_scores = ref_corr, src_corr, corr_scores
     if cfg.correspondence_limit is not None and len(corr_scores) > cfg.correspondence_limit:
@@ -233,8 +241,8 @@ def local_to_global_registration(ref_knn_points: torch.Tensor, src_knn_points: t
         start = hypotheses[inlier_counts(ver_ref, ver_src, hypotheses, cfg.acceptance_radius).argmax()]
     else:  # degenerate: start from all correspondences
         start = weighted_procrustes(ver_src, ver_ref, ver_scores)
-    transform = refine_transforms(ver_ref, ver_src, ver_scores, start, cfg)
+    transform, doubt = refine_transforms(ver_ref, ver_src, ver_scores, start, cfg), None
     if cfg.verify_candidates and len(hypotheses) > 0 and ref_cloud is not None and src_cloud is not None:
-        transform = verified_transform(transform, hypotheses, ver_ref, ver_src, ver_scores,
-                                       ref_cloud, src_cloud, cfg)
-    return ref_corr, src_corr, corr_scores, transform
+        transform, doubt = verified_transform(transform, hypotheses, ver_ref, ver_src, ver_scores,
+                                              ref_cloud, src_cloud, cfg)
+    return ref_corr, src_corr, corr_scores, transform, doubt

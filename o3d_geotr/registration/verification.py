@@ -13,7 +13,9 @@ overlap a wrong alignment can cover more of the target than the right one, and t
 say so. With `verify_icp_iterations`, every candidate is first refined by point-to-plane ICP
 of the source sample onto the target: a hypothesis a few degrees off the right alignment puts
 few points within `verify_radius` until it is refined, so unrefined it can lose to a wrong
-one that happens to lie closer.
+one that happens to lie closer. The same shares say how unique the answer is (`ambiguity`):
+a distinct candidate that puts nearly as much of the source onto the target makes the answer
+a guess, which a multiway solve should not take as an edge.
 """
 from __future__ import annotations
 
@@ -111,11 +113,40 @@ def icp_refined(candidates: torch.Tensor, target: torch.Tensor, sample: torch.Te
     return torch.tensor(np.array(refined), dtype=candidates.dtype, device=candidates.device)
 
 
-def verified_choice(candidates: torch.Tensor, support: torch.Tensor, ref_cloud: torch.Tensor,
-                    sample: torch.Tensor, cfg: LGRConfig) -> int:
-    """Index of the candidate (LGR's answer first) that puts most of the source `sample`
-    within `cfg.verify_radius` of the target, among those whose correspondence `support`
-    is at least `cfg.verify_support` times the first's; the first on ties."""
-    shares = near_shares(ref_cloud, sample, candidates, cfg.verify_radius)
-    allowed = support.cpu().numpy() >= cfg.verify_support * float(support[0])
+def supported(support: torch.Tensor, cfg: LGRConfig) -> np.ndarray:
+    """(H,) bool: the candidates whose correspondence `support` is at least
+    `cfg.verify_support` times the first's (LGR's answer)."""
+    return support.cpu().numpy() >= cfg.verify_support * float(support[0])
+
+
+def verified_choice(shares: np.ndarray, allowed: np.ndarray) -> int:
+    """Index of the `allowed` candidate (LGR's answer first) with the largest near `shares`;
+    the first on ties."""
     return int(np.argmax(np.where(allowed, shares, -1.0)))
+
+
+def motion_distance(a: torch.Tensor, b: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
+    """How far motions `a` (H, 4, 4) and `b` (4, 4) move the point `centre` apart, plus their
+    rotation angle (radians) times one unit: a distance that does not depend on where the
+    source frame's origin lies (the consensus of `pipelines.reconstruction.consistency`
+    measures edges the same way)."""
+    a, b, centre = a.double(), b.double(), centre.double()
+    moved = (a[:, :3, :3] - b[:3, :3]) @ centre + a[:, :3, 3] - b[:3, 3]
+    relative = b[:3, :3].T @ a[:, :3, :3]
+    cosine = ((relative.diagonal(dim1=1, dim2=2).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
+    return torch.linalg.norm(moved, dim=1) + torch.arccos(cosine)
+
+
+def ambiguity(candidates: torch.Tensor, shares: np.ndarray, allowed: np.ndarray, chosen: int,
+              sample: torch.Tensor, cfg: LGRConfig) -> float:
+    """The near share of the best rival alignment over the chosen one's: rivals are the
+    `allowed` candidates (the support floor, `supported`) that lie more than
+    `cfg.ambiguity_distance` from the choice (`motion_distance` at the sample's centroid). 0:
+    no rival; near 1: another alignment explains the clouds as well (a corridor alike at both
+    ends), so the answer is a guess between them."""
+    distinct = (motion_distance(candidates, candidates[chosen], sample.mean(0)) >
+                cfg.ambiguity_distance).cpu().numpy()
+    rivals = shares[allowed & distinct]
+    if len(rivals) == 0:
+        return 0.0
+    return float(min(1.0, rivals.max() / shares[chosen])) if shares[chosen] > 0 else 1.0

@@ -3,7 +3,9 @@
 
 The classical back-ends are `o3d_geotr.baselines` (Open3D tutorial settings, seeded); the
 learned one is `o3d_geotr.registration_geotransformer`. All return an Open3D
-`RegistrationResult` mapping source into target.
+`RegistrationResult` mapping source into target; `register_global_with_confidence` adds what
+the back-end itself says of its answer (GeoTransformer: LGR's inliers and the answer's
+ambiguity; the classical back-ends report nothing beyond the result's fitness).
 """
 from __future__ import annotations
 
@@ -20,6 +22,8 @@ from .config import ReconstructionConfig
 from .pair_cache import digest_of
 
 RegistrationResult = o3d.pipelines.registration.RegistrationResult
+#: What the GeoTransformer back-end reports of its own answer (`o3d_geotr.Correspondences`).
+GEOTRANSFORMER_CONFIDENCE = ("lgr_inliers", "lgr_inlier_score", "ambiguity")
 
 
 def backend_settings(backend: str, config: ReconstructionConfig) -> dict[str, Any]:
@@ -36,7 +40,8 @@ def backend_settings(backend: str, config: ReconstructionConfig) -> dict[str, An
         return {"voxel_size": config.registration.voxel_size}
     weights = config.registration.geotransformer_weights
     settings = {"weights": weights, "seed": config.registration.seed,
-                "weights_digest": digest_of(Path(weights) if weights else DEFAULT_WEIGHTS)}
+                "weights_digest": digest_of(Path(weights) if weights else DEFAULT_WEIGHTS),
+                "reports": list(GEOTRANSFORMER_CONFIDENCE)}
     orientations = config.registration.geotransformer_orientations
     # One pass (the default) keys pairs as before the setting existed: their answers stand.
     return settings if orientations == 1 else {**settings, "orientations": orientations}
@@ -72,18 +77,29 @@ def register_global(backend: str, source: o3d.geometry.PointCloud,
                     target: o3d.geometry.PointCloud,
                     config: ReconstructionConfig) -> RegistrationResult:
     """Register `source` onto `target` without an initial guess using `backend`."""
+    return register_global_with_confidence(backend, source, target, config)[0]
+
+
+def register_global_with_confidence(backend: str, source: o3d.geometry.PointCloud,
+                                    target: o3d.geometry.PointCloud, config: ReconstructionConfig
+                                    ) -> tuple[RegistrationResult, dict[str, Any]]:
+    """`register_global`'s result and the back-end's own confidence in it: for GeoTransformer
+    `GEOTRANSFORMER_CONFIDENCE` (ambiguity None where its LGR runs without the verification),
+    for the classical back-ends nothing (an empty dict)."""
     if backend == "fpfh-ransac":
         return baselines.registration_fpfh_ransac(
             source, target, voxel_size=config.registration.voxel_size,
             max_iteration=config.registration.ransac_max_iteration,
-            confidence=config.registration.ransac_confidence, seed=config.registration.seed)
+            confidence=config.registration.ransac_confidence, seed=config.registration.seed), {}
     if backend == "fgr":
         return baselines.registration_fgr(source, target, voxel_size=config.registration.voxel_size,
-                                          seed=config.registration.seed)
+                                          seed=config.registration.seed), {}
     if backend == "kiss-matcher":
         return baselines.registration_kiss_matcher(source, target,
-                                                   voxel_size=config.registration.voxel_size)
-    import o3d_geotr
-    return o3d_geotr.registration_geotransformer(
-        source, target, model=geotransformer_model(config.registration.geotransformer_weights),
-        seed=config.registration.seed, orientations=config.registration.geotransformer_orientations)
+                                                   voxel_size=config.registration.voxel_size), {}
+    result, details = geotransformer_model(config.registration.geotransformer_weights).register_with_details(
+        source, target, seed=config.registration.seed,
+        orientations=config.registration.geotransformer_orientations)
+    return result, {"lgr_inliers": details.counts["lgr_inliers"],
+                    "lgr_inlier_score": details.counts["lgr_inlier_score"],
+                    "ambiguity": None if details.ambiguity is None else round(details.ambiguity, 6)}

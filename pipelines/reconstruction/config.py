@@ -141,6 +141,9 @@ class RegistrationSettings(_Section):
     geotransformer_orientations: int = setting(1, "positive_int", ("registration",), open3d=False)
     # the weak-edge rule (registration.py); Open3D's fixed 0.3
     min_overlap_ratio: float = setting(0.3, "unit", ("registration", "refinement"), open3d=False)
+    # a back-end answer whose own ambiguity (GeoTransformer: the best distinct rival's share
+    # of the source on the target over the answer's) exceeds this is not an edge
+    max_ambiguity: float = setting(0.6, "unit", ("registration",), open3d=False)
     # FPFH + RANSAC budget (Open3D tutorial values)
     ransac_max_iteration: int = setting(100000, "positive_int", ("registration",), open3d=False)
     ransac_confidence: float = setting(0.999, "unit", ("registration",), open3d=False)

@@ -27,7 +27,7 @@ import open3d as o3d
 from tqdm import tqdm
 
 from ..atomic import write_json_atomic
-from .backends import check_backend
+from .backends import GEOTRANSFORMER_CONFIDENCE, check_backend
 from .consistency import edges_off_placement
 from .config import STAGE_SETTINGS, ReconstructionConfig, read_config_file, unused_open3d_keys
 from .fragments import (FRAGMENT_POINT_CLOUD, FRAGMENT_POSE_GRAPH_OPTIMIZED,
@@ -226,6 +226,7 @@ def register(run: _Run) -> dict[str, Any]:
                        "overlap": e.get("overlap"), "fitness": e.get("fitness"),
                        "inlier_rmse": e.get("inlier_rmse"),
                        "weakest_direction": e.get("weakest_direction"),
+                       **{name: e.get(name) for name in GEOTRANSFORMER_CONFIDENCE if name in e},
                        "seconds": e.get("seconds")}
                       for e in edges]}
 

@@ -8,7 +8,12 @@ pair with the back-end and treat accepted consecutive pairs as odometry edges.
 Weak-edge rule (Open3D's, with the threshold exposed): a back-end result is rejected if its
 transformation is the identity (the back-end found nothing) or if its overlap ratio -- the
 share of the smaller cloud, voxelised at `voxel_size`, with a correspondence within 1.4
-voxels -- is below `min_overlap_ratio`.
+voxels -- is below `min_overlap_ratio`. A back-end that reports its own doubt is also
+rejected where that doubt exceeds `max_ambiguity`: GeoTransformer's verification knows when a
+distinct alignment puts nearly as much of the source onto the target (a corridor alike at both
+ends), and such an answer passes the overlap rule as easily as a right one while nothing but
+luck chose it. It is not evidence against other edges either: where it contradicts an edge
+that nothing else confirms, the guess is the likelier of the two to be wrong.
 Kept loop closures are `uncertain` edges, which global optimisation may still prune. Every
 edge carries point-to-plane information (`information.py`).
 """
@@ -23,7 +28,7 @@ import open3d as o3d
 
 from o3d_geotr.baselines import downsample_with_normals
 
-from .backends import backend_settings, register_global
+from .backends import GEOTRANSFORMER_CONFIDENCE, backend_settings, register_global_with_confidence
 from .config import ReconstructionConfig
 from .consistency import contradicted_edges
 from .icp import ICP_RULES, multiscale_icp
@@ -88,21 +93,27 @@ def register_loop_closure_pair(paths: Sequence[Path],
     record = cache.get(key)
     if record is None:
         start = time.perf_counter()
-        result = register_global(backend, clouds[s], clouds[t], config)
+        result, confidence = register_global_with_confidence(backend, clouds[s], clouds[t], config)
         record = cache.put(key, quantize_transform(result.transformation),
                            fitness=float(result.fitness),
-                           seconds=round(time.perf_counter() - start, 3))
+                           seconds=round(time.perf_counter() - start, 3), **confidence)
     information, overlap, verdict = pair_verdict(verification[s], verification[t],
                                                  record["transformation"],
                                                  config.registration.voxel_size)
+    confidence = {name: record[name] for name in GEOTRANSFORMER_CONFIDENCE if name in record}
     record = {"transformation": record["transformation"], "fitness": record["fitness"],
               "information": information, "overlap": overlap, "seconds": record.get("seconds"),
-              **verdict}
+              **verdict, **confidence}
+    doubt = record.get("ambiguity")
     if np.allclose(record["transformation"], np.identity(4)):
         kept, reason = False, "back-end returned the identity (no registration found)"
     elif record["overlap"] < config.registration.min_overlap_ratio:
         kept, reason = False, (f"overlap {record['overlap']:.3f} < min_overlap_ratio "
                                f"{config.registration.min_overlap_ratio}")
+    elif doubt is not None and doubt > config.registration.max_ambiguity:
+        kept, reason = False, (f"ambiguous: another alignment puts {doubt:.2f} as much of the "
+                               f"source onto the target (ambiguity > max_ambiguity "
+                               f"{config.registration.max_ambiguity})")
     else:
         kept, reason = True, f"overlap {record['overlap']:.3f}"
     kind = "loop_closure" if t > s + 1 else "consecutive"
