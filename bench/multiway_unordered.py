@@ -485,24 +485,26 @@ def markdown(results: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-def common_ate(first: dict, second: dict, truth: TruthSet) -> tuple[int, float, float]:
-    """The fragments two runs both place, and each run's ATE (m) over just those, under its
-    alignment to the truth fitted on just those (`best_alignment`)."""
-    common = sorted(set(first["poses"]) & set(second["poses"]), key=int)
+def common_ate(rows: Sequence[dict], truth: TruthSet) -> tuple[int, list[float]]:
+    """The fragments that all of `rows` place, and each run's ATE (m) over just those, under
+    its alignment to the truth fitted on just those (`best_alignment`)."""
+    common = sorted(set.intersection(*(set(row["poses"]) for row in rows)), key=int)
     if not common:
-        return 0, float("nan"), float("nan")
+        return 0, [float("nan")] * len(rows)
     ates = []
-    for row in (first, second):
+    for row in rows:
         errors, _ = best_alignment([np.array(row["poses"][f]) for f in common], truth,
                                    [int(f) for f in common])
         ates.append(float(np.sqrt(np.mean([m ** 2 for m, _ in errors]))))
-    return len(common), ates[0], ates[1]
+    return len(common), ates
 
 
 def verdicts(results: dict[str, dict]) -> list[str]:
     """Per set: does geotransformer place at least as many fragments within tolerance as
-    each classical back-end that has a result, and at what ATE over the fragments both place
-    (`common_ate`)?"""
+    each classical back-end that has a result, and at what ATE over the fragments both place,
+    beside the truth oracle's over the same fragments (`common_ate`: where the oracle's own
+    ATE differs from a back-end's as much as two back-ends differ, refinement and pose-graph
+    optimisation decide those millimetres, not the back-end)?"""
     lines = []
     for name, entry in results.items():
         rows = entry["rows"]
@@ -514,8 +516,9 @@ def verdicts(results: dict[str, dict]) -> list[str]:
                   for b, r in rows.items() if b not in ("geotransformer", TRUTH)}
         verdict = ("at least as many as" if all(learned >= n for n in others.values()
                                                 if isinstance(n, int)) else "FEWER than")
-        shared = [f"{backend} {ours:.3f} against {theirs:.3f} over the {both} both place"
-                  for backend, (both, ours, theirs) in entry.get("common_ate", {}).items()]
+        shared = [f"{backend} {ours:.3f} against {theirs:.3f} over the {both} both place "
+                  f"(the truth {oracle:.3f})"
+                  for backend, (both, (ours, theirs, oracle)) in entry.get("common_ate", {}).items()]
         lines.append(f"{name}: geotransformer places {learned} within tolerance, {verdict} "
                      f"{', '.join(f'{b} {n}' for b, n in others.items())} "
                      f"(truth: {rows[TRUTH].get('within_tolerance', 'failed')})"
@@ -543,10 +546,10 @@ def benchmark_unordered(args: argparse.Namespace, config: dict) -> None:
                   f"{len(truth.poses)} within tolerance", flush=True)
         results[truth.name] = {"folder": str(folder), "about": truth.about, "rows": rows,
                                "common_ate": {
-                                   backend: common_ate(rows["geotransformer"], row, truth)
+                                   backend: common_ate([rows["geotransformer"], row, rows[TRUTH]], truth)
                                    for backend, row in rows.items()
-                                   if backend not in ("geotransformer", TRUTH)
-                                   and "poses" in row and "poses" in rows.get("geotransformer", {})}}
+                                   if backend not in ("geotransformer", TRUTH) and all(
+                                       "poses" in r for r in (row, rows[TRUTH], rows.get("geotransformer", {})))}}
     output = {"truth": TRUTH_NOTE, "tolerance": {"metres": PLACED_METRES,
                                                  "degrees": PLACED_DEGREES}, "sets": results}
     print(markdown(results) if args.markdown else json.dumps(output, indent=1))
