@@ -266,6 +266,8 @@ def test_fragment_folder_input_skips_stage_one(run, tmp_path):
     assert report["depth_max_auto"] is None      # no depth is read
     registration = report["stages"]["registration"]
     assert registration["fragments_in_graph"] == [0, 2, 3]
+    placed = {str(folder / f"cloud_bin_{i}.ply") for i in (0, 2, 3)}
+    assert {entry["fragment"] for entry in registration["fragments_unconfirmed"]} <= placed
     [not_placed] = registration["fragments_not_placed"]
     assert not_placed["fragment"] == str(folder / "cloud_bin_1.ply")
     assert not_placed["reason"].startswith("no pair of it passed the weak-edge rule (best: ")

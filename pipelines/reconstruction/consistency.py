@@ -207,18 +207,18 @@ class _Hypotheses:
         return forest, agreeing
 
 
-def _bridges(n_nodes: int, pairs: set[tuple[int, int]],
-             candidates: Sequence[tuple[int, int]]) -> set[tuple[int, int]]:
+def bridges(n_nodes: int, pairs: set[tuple[int, int]],
+            candidates: Sequence[tuple[int, int]]) -> set[tuple[int, int]]:
     """The `candidates` (edges of `pairs`) without which their two ends are disconnected."""
-    bridges = set()
+    found = set()
     for edge in candidates:
         components = _Components(n_nodes)
         for s, t in pairs:
             if (s, t) != edge:
                 components.join(s, t)
         if components.find(edge[0]) != components.find(edge[1]):
-            bridges.add(edge)
-    return bridges
+            found.add(edge)
+    return found
 
 
 def contradicted_edges(edges: Sequence[dict[str, Any]], centres: Sequence[np.ndarray],
@@ -242,15 +242,29 @@ def contradicted_edges(edges: Sequence[dict[str, Any]], centres: Sequence[np.nda
     tree = _Forest(len(centres), motions, _kruskal(len(centres), hypotheses.trusted(agreeing)))
     tree_pairs = {(min(c, p), max(c, p)) for c in range(len(centres))
                   for p in [tree.parent[c]] if p >= 0}
-    bridges = _bridges(len(centres), agreeing, sorted(tree_pairs & agreeing))
+    unconfirmed = bridges(len(centres), agreeing, sorted(tree_pairs & agreeing))
     for rival in sorted(set(kept) - agreeing):
         for child, parent in tree.path(*rival):
             bridge = (min(child, parent), max(child, parent))
-            if bridge in bridges and kept[bridge] not in rejected:
+            if bridge in unconfirmed and kept[bridge] not in rejected:
                 rejected[kept[bridge]] = (
                     f"ambiguous: edge {rival[0]}-{rival[1]} contradicts it and no loop of "
                     "agreeing edges confirms it, so nothing decides which of the two is wrong")
     return rejected
+
+
+def unconfirmed_fragments(n_nodes: int, edges: Sequence[dict[str, Any]]) -> dict[int, list[tuple[int, int]]]:
+    """The fragments whose every kept edge is a bridge of the kept edges (no loop of kept
+    edges runs through them), each with those edges: their placement rests on single
+    registrations that nothing cross-checks, so a wrong one there cannot be told."""
+    kept = {(e["source"], e["target"]) for e in edges if e["kept"]}
+    loose = bridges(n_nodes, kept, sorted(kept))
+    found = {}
+    for node in range(n_nodes):
+        own = sorted(pair for pair in kept if node in pair)
+        if own and all(pair in loose for pair in own):
+            found[node] = own
+    return found
 
 
 def edges_off_placement(edges: Sequence[tuple[int, int, np.ndarray]],
@@ -275,7 +289,7 @@ def edges_off_placement(edges: Sequence[tuple[int, int, np.ndarray]],
         for a, b in rest:
             components.join(a, b)
         at_ends = sorted(pair for pair in rest if s in pair or t in pair)
-        if components.find(s) == components.find(t) and not _bridges(len(poses), rest, at_ends):
+        if components.find(s) == components.find(t) and not bridges(len(poses), rest, at_ends):
             del remaining[k]
             found.append((k, round(error, 4)))
     return found

@@ -28,7 +28,7 @@ from tqdm import tqdm
 
 from ..atomic import write_json_atomic
 from .backends import GEOTRANSFORMER_CONFIDENCE, check_backend
-from .consistency import edges_off_placement
+from .consistency import edges_off_placement, unconfirmed_fragments
 from .config import STAGE_SETTINGS, ReconstructionConfig, read_config_file, unused_open3d_keys
 from .fragments import (FRAGMENT_POINT_CLOUD, FRAGMENT_POSE_GRAPH_OPTIMIZED,
                         boundary_odometry, fragment_frame_ranges, fragment_poses,
@@ -210,11 +210,16 @@ def register(run: _Run) -> dict[str, Any]:
                                                       lambda: bar.update())
     write_pose_graph(run.out / GLOBAL_POSE_GRAPH, pose_graph)
     loops = [e for e in edges if e["kind"] != "odometry"]
+    unconfirmed = {} if odometry_init is not None else {
+        i: pairs for i, pairs in unconfirmed_fragments(n, edges).items() if i in nodes}
     return {"backend": run.config.registration.global_registration, "pairs": len(edges),
             "fragments_in_graph": nodes,
             "fragments_not_placed": [{"fragment": str(run.fragment_paths[i]), "reason": reason}
                                      for i, reason in not_placed_reasons(n, nodes,
                                                                          edges).items()],
+            "fragments_unconfirmed": [{"fragment": str(run.fragment_paths[i]),
+                                       "edges": [f"{s}-{t}" for s, t in pairs]}
+                                      for i, pairs in unconfirmed.items()],
             "odometry_edges": len(edges) - len(loops),
             "loop_closure_candidates": len(loops),
             "loop_closures_kept": sum(e["kept"] for e in loops),
