@@ -126,15 +126,16 @@ def verified_choice(shares: np.ndarray, allowed: np.ndarray) -> int:
 
 
 def motion_distance(a: torch.Tensor, b: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
-    """How far motions `a` (H, 4, 4) and `b` (4, 4) move the point `centre` apart, plus their
-    rotation angle (radians) times one unit: a distance that does not depend on where the
-    source frame's origin lies (the consensus of `pipelines.reconstruction.consistency`
-    measures edges the same way)."""
+    """How far motions `a` (..., 4, 4) and `b` ((..., 4, 4) or (4, 4)) move the point `centre`
+    ((..., 3) or (3,)) apart, plus their rotation angle (radians) times one unit, in float64: a
+    distance that does not depend on where the source frame's origin lies. The multiway
+    consensus measures its edges with it too (`pipelines.reconstruction.consistency`)."""
     a, b, centre = a.double(), b.double(), centre.double()
-    moved = (a[:, :3, :3] - b[:3, :3]) @ centre + a[:, :3, 3] - b[:3, 3]
-    relative = b[:3, :3].T @ a[:, :3, :3]
-    cosine = ((relative.diagonal(dim1=1, dim2=2).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
-    return torch.linalg.norm(moved, dim=1) + torch.arccos(cosine)
+    moved = ((a[..., :3, :3] - b[..., :3, :3]) @ centre.unsqueeze(-1)).squeeze(-1) \
+        + a[..., :3, 3] - b[..., :3, 3]
+    relative = b[..., :3, :3].transpose(-1, -2) @ a[..., :3, :3]
+    cosine = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
+    return torch.linalg.norm(moved, dim=-1) + torch.arccos(cosine)
 
 
 def ambiguity(candidates: torch.Tensor, shares: np.ndarray, allowed: np.ndarray, chosen: int,

@@ -35,6 +35,9 @@ from __future__ import annotations
 from typing import Any, Sequence
 
 import numpy as np
+import torch
+
+from o3d_geotr.registration.verification import motion_distance
 
 from ..evaluation.motion_errors import rotation_error_degrees
 
@@ -143,12 +146,11 @@ def _triangle_support(motions: dict[tuple[int, int], np.ndarray], centres: Seque
 
 
 def _deviations(motions: np.ndarray, implied: np.ndarray, centres: np.ndarray) -> np.ndarray:
-    """`deviation` of many motion pairs at once ((m, 4, 4), (m, 4, 4), (m, 3))."""
-    moved = (np.einsum("mij,mj->mi", motions[:, :3, :3] - implied[:, :3, :3], centres)
-             + motions[:, :3, 3] - implied[:, :3, 3])
-    relative = np.einsum("mji,mjk->mik", implied[:, :3, :3], motions[:, :3, :3])
-    cosine = np.clip((np.trace(relative, axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
-    return np.linalg.norm(moved, axis=1) + np.arccos(cosine)
+    """`deviation` of many motion pairs at once ((m, 4, 4), (m, 4, 4), (m, 3)): the
+    verification's `motion_distance`, so that GeoTransformer's ambiguity and the consensus
+    call two alignments distinct by the same measure."""
+    return motion_distance(*(torch.from_numpy(np.asarray(x, dtype=np.float64))
+                             for x in (motions, implied, centres))).numpy()
 
 
 class _Hypotheses:
