@@ -67,9 +67,12 @@ from pipelines.evaluation.motion_errors import rotation_error_degrees  # noqa: E
 from pipelines.evaluation.trajectory import rigid_alignment  # noqa: E402
 from pipelines.io_formats import read_camera_poses_log, read_overlap_log  # noqa: E402
 from pipelines.reconstruction import registration  # noqa: E402
+from pipelines.reconstruction.config import load_config  # noqa: E402
 from pipelines.reconstruction.geometry_files import read_pose_graph, write_point_cloud  # noqa: E402
+from pipelines.reconstruction.icp import multiscale_icp  # noqa: E402
 from pipelines.reconstruction.inputs import read_fragment  # noqa: E402
 from pipelines.reconstruction.pipeline import REFINED_POSE_GRAPH_OPTIMIZED  # noqa: E402
+from pipelines.reconstruction.refinement import REFINE_ITERATIONS  # noqa: E402
 from pipelines.synthetic import SynthConfig  # noqa: E402
 
 TRUTH = "truth (oracle)"
@@ -286,6 +289,28 @@ def pose_error(estimate: np.ndarray, truth: np.ndarray, centre: np.ndarray) -> t
     return float(np.linalg.norm(moved[0] - moved[1])), rotation_error_degrees(estimate, truth)
 
 
+def truth_icp_spread(truth: TruthSet, config: dict) -> float:
+    """Median distance (metres, at the source's centroid) by which the refinement's ICP moves
+    the true relative pose of the set's pairs that overlap (a tenth of the source within
+    GT_CHECK_RADIUS under the truth): how far the fragments' own geometry disagrees with
+    their truth. A real set's poses come from the sensor's tracking and its fragments are
+    fused with them, so both carry centimetres of error; an ATE below this spread cannot tell
+    a back-end from the truth."""
+    voxel = load_config(None, config).registration.voxel_size
+    clouds = [read_fragment(truth.folder / f"cloud_bin_{k}.ply") for k in range(len(truth.poses))]
+    moves = []
+    for s in range(len(clouds)):
+        for t in range(s + 1, len(clouds)):
+            motion = truth.relative(s, t)
+            evaluation = o3d.pipelines.registration.evaluate_registration(
+                clouds[s], clouds[t], GT_CHECK_RADIUS, motion)
+            if evaluation.fitness >= 0.1:
+                refined, _, _ = multiscale_icp(clouds[s], clouds[t], [voxel, voxel / 2, voxel / 4],
+                                               REFINE_ITERATIONS, motion)
+                moves.append(pose_error(refined, motion, truth.centres[s])[0])
+    return float(np.median(moves)) if moves else 0.0
+
+
 def make_real_sets(work: Path, real: Path, seed: int) -> list[Path]:
     """The six real fragments as two sets, in their own frames and each moved into a random
     frame (built once under work/sets); prints how their true poses were chained and how far
@@ -499,12 +524,23 @@ def common_ate(rows: Sequence[dict], truth: TruthSet) -> tuple[int, list[float]]
     return len(common), ates
 
 
+def ate_verdict(ours: float, theirs: float, spread: float | None) -> str:
+    """Whether an ATE `ours` is no higher than `theirs`, or higher by less than ICP moves the
+    set's own truth (`truth_icp_spread`): a difference nothing measured here can rank."""
+    if ours <= theirs:
+        return "no higher"
+    if spread is not None and ours - theirs <= spread:
+        return f"higher by {ours - theirs:.4f}, less than the truth's ICP spread"
+    return "HIGHER"
+
+
 def verdicts(results: dict[str, dict]) -> list[str]:
     """Per set: does geotransformer place at least as many fragments within tolerance as
     each classical back-end that has a result, and at what ATE over the fragments both place,
     beside the truth oracle's over the same fragments (`common_ate`: where the oracle's own
     ATE differs from a back-end's as much as two back-ends differ, refinement and pose-graph
-    optimisation decide those millimetres, not the back-end)?"""
+    optimisation decide those millimetres, not the back-end), and is that ATE no higher
+    (`ate_verdict`, against the set's `truth_icp_spread`)?"""
     lines = []
     for name, entry in results.items():
         rows = entry["rows"]
@@ -516,12 +552,14 @@ def verdicts(results: dict[str, dict]) -> list[str]:
                   for b, r in rows.items() if b not in ("geotransformer", TRUTH)}
         verdict = ("at least as many as" if all(learned >= n for n in others.values()
                                                 if isinstance(n, int)) else "FEWER than")
-        shared = [f"{backend} {ours:.3f} against {theirs:.3f} over the {both} both place "
-                  f"(the truth {oracle:.3f})"
+        spread = entry.get("truth_icp_spread")
+        shared = [f"{backend} {ours:.4f} against {theirs:.4f} over the {both} both place "
+                  f"(the truth {oracle:.4f}): {ate_verdict(ours, theirs, spread)}"
                   for backend, (both, (ours, theirs, oracle)) in entry.get("common_ate", {}).items()]
         lines.append(f"{name}: geotransformer places {learned} within tolerance, {verdict} "
                      f"{', '.join(f'{b} {n}' for b, n in others.items())} "
                      f"(truth: {rows[TRUTH].get('within_tolerance', 'failed')})"
+                     + (f"; the truth's ICP spread {spread:.4f} m" if spread is not None else "")
                      + (f"; ATE (m): {'; '.join(shared)}" if shared else ""))
     return lines
 
@@ -545,6 +583,7 @@ def benchmark_unordered(args: argparse.Namespace, config: dict) -> None:
             print(f"{truth.name} {backend}: {rows[backend].get('within_tolerance', '-')} of "
                   f"{len(truth.poses)} within tolerance", flush=True)
         results[truth.name] = {"folder": str(folder), "about": truth.about, "rows": rows,
+                               "truth_icp_spread": truth_icp_spread(truth, config),
                                "common_ate": {
                                    backend: common_ate([rows["geotransformer"], row, rows[TRUTH]], truth)
                                    for backend, row in rows.items()

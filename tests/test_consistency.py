@@ -4,8 +4,10 @@ it, and correct or merely noisy edge sets keep everything."""
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipelines.reconstruction.consistency import (CYCLE_TOLERANCE, _deviations, contradicted_edges,
-                                                  deviation, edges_off_placement, unconfirmed_fragments)
+from pipelines.reconstruction.consistency import (CYCLE_TOLERANCE, _deviations, confirmed_guesses,
+                                                  contradicted_edges, edges_off_placement,
+                                                  unconfirmed_fragments)
+from pipelines.reconstruction.motions import deviation
 
 
 def _poses(n_fragments: int, seed: int = 0) -> list[np.ndarray]:
@@ -131,3 +133,19 @@ def test_fragments_on_edges_no_loop_confirms_are_named():
     assert unconfirmed_fragments(6, edges) == {3: [(2, 3), (3, 4)], 4: [(3, 4)]}
     edges[-1]["kept"] = True                       # 1-4 closes the loop 1-2-3-4
     assert unconfirmed_fragments(6, edges) == {}
+
+
+def test_guesses_that_agree_with_the_placement_are_confirmed():
+    """Kept chain 0-1-2-3 and 4-5 apart; guesses: 0-2 right (confirmed), 1-3 a metre off (not),
+    2-4 right but between fragments no kept edge connects (nothing to agree with), and a kept
+    edge flagged as a guess is not counted again."""
+    every = {(e["source"], e["target"]): e for e in _edges(6)}
+    chain = [every[p] for p in ((0, 1), (1, 2), (2, 3), (4, 5))]
+    guesses = [{**every[(0, 2)], "kept": False, "guess": True},
+               {**_shifted(every[(1, 3)], 1.0), "kept": False, "guess": True},
+               {**every[(2, 4)], "kept": False, "guess": True}]
+    edges = chain + guesses + [{**every[(0, 3)], "guess": True}]
+    confirmed = confirmed_guesses(edges, _centres(6))
+    assert list(confirmed) == [4]
+    assert confirmed[4].startswith("ambiguous, but it agrees with the placement that 5 kept edges")
+    assert confirmed_guesses([{**e, "guess": False} for e in edges], _centres(6)) == {}

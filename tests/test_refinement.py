@@ -6,7 +6,7 @@ import open3d as o3d
 import pytest
 
 from pipelines.reconstruction import load_config
-from pipelines.reconstruction.icp import multiscale_icp, truncated_cost
+from pipelines.reconstruction.icp import icp_diverged, multiscale_icp, truncated_cost
 from pipelines.reconstruction.pair_cache import PairCache
 from pipelines.reconstruction.refinement import discover_loop_closures, refine_pose_graph
 
@@ -85,6 +85,18 @@ def test_icp_guard_weighs_inlier_share_and_residual_together():
     # losing a fifth of the inliers is worse, even at a lower residual
     assert truncated_cost(_evaluation(0.70, 0.004), distance) > truncated_cost(start, distance)
     assert truncated_cost(_evaluation(0.0, 0.0), distance) == pytest.approx(distance ** 2)
+
+
+def test_icp_that_ends_near_its_start_has_converged_whatever_its_last_digits():
+    """A synthetic room's fragment pair: from a back-end answer 2.9 mm off the truth, coloured
+    ICP moved 4 mm (within a 1.25 cm voxel) to 1.6 mm off, at a truncated cost 6e-5 higher
+    than the start's, as ICP from the truth itself reached. Kept, the start would have made
+    the edge depend on which back-end answered. A result a few voxels away at a higher cost has
+    slid off: that is divergence."""
+    voxel = 0.0125
+    assert not icp_diverged(1.6170e-4, 1.6171e-4, 0.004, voxel)
+    assert icp_diverged(1.6170e-4, 1.6171e-4, 0.05, voxel)
+    assert not icp_diverged(1.6170e-4, 1.2e-4, 0.05, voxel)      # lower cost: converged
 
 
 def test_multiscale_icp_converges_or_stays_at_the_start_when_lost():

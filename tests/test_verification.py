@@ -12,7 +12,7 @@ from o3d_geotr.registration.procrustes import apply_transform
 from o3d_geotr.registration.verification import (OccupancyGrid, even_sample, icp_refined, motion_distance,
                                                   near_shares)
 from pipelines.evaluation.motion_errors import rotation_error_degrees
-from pipelines.reconstruction.consistency import deviation
+from pipelines.reconstruction.motions import deviation
 
 
 def _transforms(count: int, seed: int, degrees: float, metres: float) -> torch.Tensor:

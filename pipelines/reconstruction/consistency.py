@@ -26,6 +26,11 @@ Huber & Hebert 2003):
    crosses a bridge of the agreeing edges (an edge no loop of agreeing edges confirms), the
    bridge has no more support than its rival: one bad loop cannot say which of its edges is
    wrong, so the bridge is rejected too and the fragments beyond it are not placed through it.
+6. A guess (an answer the back-end itself calls ambiguous, `guess` set) takes no part in
+   steps 1-5: on its own it cannot say which of two alignments is right. Once the kept edges
+   have settled, a guess that agrees with their placement is right after all (the placement
+   picked its alignment) and is kept, adding a loop (`confirmed_guesses`); one that disagrees
+   stays out and contests nothing.
 
 The line-process optimisation that follows then works on edges that agree with each other;
 on RGB-D sequences the odometry chain plays this part and this module is not used.
@@ -39,7 +44,7 @@ import torch
 
 from o3d_geotr.registration.verification import motion_distance
 
-from ..evaluation.motion_errors import rotation_error_degrees
+from .motions import deviation
 
 # How far two motions of one edge may move the source's points (metres, at its centroid plus
 # the rotation angle at 1 m) per sqrt(edge on the path): a back-end's answer before ICP may
@@ -90,13 +95,6 @@ class _Forest:
             up_t.append((t, self.parent[t]))
             s, t = self.parent[s], self.parent[t]
         return up_s + up_t
-
-
-def deviation(a: np.ndarray, b: np.ndarray, centre: np.ndarray) -> float:
-    """How far motions `a` and `b` move the point `centre` apart, plus their rotation angle
-    (radians) times 1 m: metres, independent of where the fragment's frame origin lies."""
-    return (float(np.linalg.norm((a[:3, :3] - b[:3, :3]) @ centre + a[:3, 3] - b[:3, 3]))
-            + float(np.radians(rotation_error_degrees(a, b))))
 
 
 class _Components:
@@ -253,6 +251,32 @@ def contradicted_edges(edges: Sequence[dict[str, Any]], centres: Sequence[np.nda
                     f"ambiguous: edge {rival[0]}-{rival[1]} contradicts it and no loop of "
                     "agreeing edges confirms it, so nothing decides which of the two is wrong")
     return rejected
+
+
+def confirmed_guesses(edges: Sequence[dict[str, Any]], centres: Sequence[np.ndarray],
+                      tolerance: float = CYCLE_TOLERANCE) -> dict[int, str]:
+    """Indices into `edges` of the guesses (`guess` set, not kept) that agree with the
+    consensus placement of the kept edges (as `contradicted_edges` places them) between two
+    fragments the kept edges connect, each with its reason."""
+    kept = {(e["source"], e["target"]): n for n, e in enumerate(edges) if e["kept"]}
+    guesses = [n for n, e in enumerate(edges) if e.get("guess") and not e["kept"]]
+    if not kept or not guesses:
+        return {}
+    motions = {pair: np.asarray(edges[n]["transformation"], dtype=float) for pair, n in kept.items()}
+    overlaps = {pair: float(edges[n].get("overlap") or 0.0) for pair, n in kept.items()}
+    hypotheses = _Hypotheses(len(centres), motions, overlaps, centres, tolerance)
+    forest, agreeing = hypotheses.best()
+    confirmed = {}
+    for n in guesses:
+        s, t = edges[n]["source"], edges[n]["target"]
+        if forest.root[s] != forest.root[t]:
+            continue
+        implied = np.linalg.inv(forest.poses[t]) @ forest.poses[s]
+        error = deviation(np.asarray(edges[n]["transformation"], dtype=float), implied, centres[s])
+        if error <= hypotheses.limit(forest, (s, t)):
+            confirmed[n] = (f"ambiguous, but it agrees with the placement that {len(agreeing)} "
+                            f"kept edges agree on (off by {error:.2f} m): confirmed")
+    return confirmed
 
 
 def unconfirmed_fragments(n_nodes: int, edges: Sequence[dict[str, Any]]) -> dict[int, list[tuple[int, int]]]:

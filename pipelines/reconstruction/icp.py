@@ -3,9 +3,12 @@
 
 Divergence guard: ICP's result replaces `init` unless it fits worse by the truncated
 quadratic cost ICP minimises -- mean over source points of min(d, tau)^2, tau the finest
-correspondence distance. That one number weighs inlier share and residual together, so a
-result that gives up a little fitness for a much lower residual counts as converged
-(docs/design.md, "ICP divergence guard").
+correspondence distance -- and lies farther from `init` than CONVERGED_VOXELS finest voxels.
+That one number weighs inlier share and residual together, so a result that gives up a little
+fitness for a much lower residual counts as converged; and ICP that ends within a fraction of
+a voxel of its start has converged there, whatever the last digits of its cost say, so its
+result does not depend on which nearby start it was given (docs/design.md, "ICP divergence
+guard").
 """
 from __future__ import annotations
 
@@ -15,13 +18,19 @@ import open3d as o3d
 from o3d_geotr.baselines import downsample_with_normals
 
 from .information import INFORMATION_RULE, edge_information
+from .motions import deviation
 from .numerics import quantize_information, quantize_transform
 
 reg = o3d.pipelines.registration
 LAMBDA_GEOMETRIC = 0.968  # Open3D reconstruction system's coloured-ICP weight
+# A result within this many finest voxels of its start (`motions.deviation` at the source's
+# centroid) has converged, not diverged: its cost may end a hair above the start's, as the
+# correspondences are found anew at each iteration.
+CONVERGED_VOXELS = 1.0
 # The rules behind every `multiscale_icp` result (its information matrix, its divergence
 # guard): part of the cache key of each cached one.
-ICP_RULES = {"information": INFORMATION_RULE, "guard": "truncated-quadratic-cost"}
+ICP_RULES = {"information": INFORMATION_RULE,
+             "guard": f"truncated-quadratic-cost, converged within {CONVERGED_VOXELS} voxels"}
 
 
 def truncated_cost(evaluation: reg.RegistrationResult, distance: float) -> float:
@@ -29,6 +38,13 @@ def truncated_cost(evaluation: reg.RegistrationResult, distance: float) -> float
     `distance`: inliers contribute their squared residual, the rest distance^2."""
     fitness = evaluation.fitness
     return fitness * evaluation.inlier_rmse ** 2 + (1.0 - fitness) * distance ** 2
+
+
+def icp_diverged(before: float, after: float, moved: float, finest_voxel: float) -> bool:
+    """Whether ICP diverged: its result has a higher `truncated_cost` (`after`) than its
+    start (`before`) and lies farther than CONVERGED_VOXELS finest voxels (`moved`, metres
+    by `motions.deviation`) from it."""
+    return after > before and moved > CONVERGED_VOXELS * finest_voxel
 
 
 def _icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCloud, distance: float,
@@ -53,7 +69,8 @@ def multiscale_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCl
     ICP run with a 1.4-voxel correspondence distance, as Open3D's reconstruction system.
     `method` "color" falls back to point-to-plane when a cloud has no colours.
     Guard: if ICP loses all correspondences, or the result has a higher `truncated_cost`
-    than `init` at the finest scale, ICP has diverged and `init` is kept.
+    than `init` at the finest scale and lies more than CONVERGED_VOXELS finest voxels from it,
+    ICP has diverged and `init` is kept.
     Returns (transformation, information at the finest scale, kept_initial).
     """
     if method == "color" and not (source.has_colors() and target.has_colors()):
@@ -72,7 +89,9 @@ def multiscale_icp(source: o3d.geometry.PointCloud, target: o3d.geometry.PointCl
             break
     before = reg.evaluate_registration(src, tgt, distance, init)
     after = reg.evaluate_registration(src, tgt, distance, transformation)
-    kept_initial = lost or truncated_cost(after, distance) > truncated_cost(before, distance)
+    moved = deviation(transformation, init, np.asarray(source.get_center()))
+    kept_initial = lost or icp_diverged(truncated_cost(before, distance),
+                                        truncated_cost(after, distance), moved, voxel_sizes[-1])
     if kept_initial:
         transformation = init
     information, _ = edge_information(src, tgt, transformation, distance)

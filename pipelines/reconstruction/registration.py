@@ -13,7 +13,9 @@ rejected where that doubt exceeds `max_ambiguity`: GeoTransformer's verification
 distinct alignment puts nearly as much of the source onto the target (a corridor alike at both
 ends), and such an answer passes the overlap rule as easily as a right one while nothing but
 luck chose it. It is not evidence against other edges either: where it contradicts an edge
-that nothing else confirms, the guess is the likelier of the two to be wrong.
+that nothing else confirms, the guess is the likelier of the two to be wrong. In a fragment
+folder such a guess is kept after all where it agrees with the placement the kept edges agree
+on (`consistency.confirmed_guesses`): the placement has told which of the two it was.
 Kept loop closures are `uncertain` edges, which global optimisation may still prune. Every
 edge carries point-to-plane information (`information.py`).
 """
@@ -30,7 +32,7 @@ from o3d_geotr.baselines import downsample_with_normals
 
 from .backends import GEOTRANSFORMER_CONFIDENCE, backend_settings, register_global_with_confidence
 from .config import ReconstructionConfig
-from .consistency import contradicted_edges
+from .consistency import confirmed_guesses, contradicted_edges
 from .icp import ICP_RULES, multiscale_icp
 from .information import point_to_plane_terms, with_prior
 from .numerics import quantize_information, quantize_transform
@@ -117,7 +119,8 @@ def register_loop_closure_pair(paths: Sequence[Path],
     else:
         kept, reason = True, f"overlap {record['overlap']:.3f}"
     kind = "loop_closure" if t > s + 1 else "consecutive"
-    return {**record, "source": s, "target": t, "kind": kind, "kept": kept, "reason": reason}
+    return {**record, "source": s, "target": t, "kind": kind, "kept": kept, "reason": reason,
+            "guess": reason.startswith("ambiguous")}
 
 
 def not_placed_reasons(n_nodes: int, nodes: Sequence[int], edges: Sequence[dict[str, Any]]
@@ -245,5 +248,7 @@ def register_fragments(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Poin
         centres = [np.asarray(cloud.get_center()) for cloud in clouds]
         for n, reason in contradicted_edges(edges, centres).items():
             edges[n] = {**edges[n], "kept": False, "reason": reason, "contradicted": True}
+        for n, reason in confirmed_guesses(edges, centres).items():
+            edges[n] = {**edges[n], "kept": True, "reason": reason}
     nodes = largest_component(len(paths), edges)
     return build_pose_graph(nodes, edges, chain_poses(nodes, edges)), edges, nodes
