@@ -185,3 +185,30 @@ def test_pair_verdict_tells_a_sliding_plane_from_a_pinned_corner():
         assert overlap == 1.0 and verdict["inlier_rmse"] == 0.0
         weakest[name] = verdict["weakest_direction"]
     assert weakest["plane"] < 1e-6 < 0.01 < weakest["corner"]
+
+
+def test_the_weak_edge_rule_calls_a_sliding_answer_a_guess():
+    """The verdict of a plane on a plane fails `min_weakest_direction` (it could slide: a
+    guess, not an edge); the corner's passes; an ambiguous answer is a guess too, and 0
+    turns the sliding rule off."""
+    from pipelines.reconstruction.config import load_config
+    from pipelines.reconstruction.registration import (GUESSES, pair_verdict, verification_clouds,
+                                                       weak_edge_verdict)
+    plane = np.c_[np.random.default_rng(0).uniform(0, 2, (4000, 2)), np.zeros(4000)]
+    corner = np.concatenate([plane, plane[:, [0, 2, 1]], plane[:, [2, 0, 1]]])
+    shift = np.identity(4)
+    shift[:3, 3] = [0.5, 0.0, 0.0]
+    config = load_config(None, {"voxel_size": 0.05})
+    verdicts = {}
+    for name, points in (("plane", plane), ("corner", corner)):
+        moved = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points - shift[:3, 3]))
+        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points))
+        source, target = verification_clouds([moved, cloud], 0.05)
+        _, overlap, verdict = pair_verdict(source, target, shift, 0.05)    # aligns them exactly
+        verdicts[name] = {"transformation": shift, "overlap": overlap, **verdict}
+    kept, reason = weak_edge_verdict(verdicts["plane"], config)
+    assert not kept and reason.startswith("sliding") and reason.startswith(GUESSES)
+    assert weak_edge_verdict(verdicts["plane"], config.replace(min_weakest_direction=0.0))[0]
+    assert weak_edge_verdict(verdicts["corner"], config) == (True, "overlap 1.000")
+    kept, reason = weak_edge_verdict({**verdicts["corner"], "ambiguity": 0.9}, config)
+    assert not kept and reason.startswith("ambiguous")

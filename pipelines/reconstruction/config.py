@@ -144,6 +144,10 @@ class RegistrationSettings(_Section):
     # a back-end answer whose own ambiguity (GeoTransformer: the best distinct rival's share
     # of the source on the target over the answer's) exceeds this is not an edge
     max_ambiguity: float = setting(0.6, "unit", ("registration",), open3d=False)
+    # nor is one whose aligned overlap pins some motion direction less than this (the
+    # smallest eigenvalue of the point-to-plane information per correspondence: fragments
+    # that meet only on a plane can slide along it); 0: off
+    min_weakest_direction: float = setting(0.0005, "non_negative", ("registration",), open3d=False)
     # FPFH + RANSAC budget (Open3D tutorial values)
     ransac_max_iteration: int = setting(100000, "positive_int", ("registration",), open3d=False)
     ransac_confidence: float = setting(0.999, "unit", ("registration",), open3d=False)

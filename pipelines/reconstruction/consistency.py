@@ -26,7 +26,8 @@ Huber & Hebert 2003):
    crosses a bridge of the agreeing edges (an edge no loop of agreeing edges confirms), the
    bridge has no more support than its rival: one bad loop cannot say which of its edges is
    wrong, so the bridge is rejected too and the fragments beyond it are not placed through it.
-6. A guess (an answer the back-end itself calls ambiguous, `guess` set) takes no part in
+6. A guess (an answer the back-end itself calls ambiguous, or one that can slide along a
+   plane: `guess` set by the weak-edge rule) takes no part in
    steps 1-5: on its own it cannot say which of two alignments is right. Once the kept edges
    have settled, a guess that agrees with their placement is right after all (the placement
    picked its alignment) and is kept, adding a loop (`confirmed_guesses`); one that disagrees

@@ -15,7 +15,10 @@ ends), and such an answer passes the overlap rule as easily as a right one while
 luck chose it. It is not evidence against other edges either: where it contradicts an edge
 that nothing else confirms, the guess is the likelier of the two to be wrong. In a fragment
 folder such a guess is kept after all where it agrees with the placement the kept edges agree
-on (`consistency.confirmed_guesses`): the placement has told which of the two it was.
+on (`consistency.confirmed_guesses`): the placement has told which of the two it was. So is
+an answer whose aligned overlap pins some motion direction less than `min_weakest_direction`
+(`pair_verdict`'s weakest direction): fragments that meet only on a floor or a wall match
+anywhere along it, and the back-end's answer there is a guess along that direction.
 Kept loop closures are `uncertain` edges, which global optimisation may still prune. Every
 edge carries point-to-plane information (`information.py`).
 """
@@ -83,6 +86,30 @@ def register_odometry_pair(paths: Sequence[Path], clouds: Sequence[o3d.geometry.
             "reason": "odometry"}
 
 
+#: Reasons of `weak_edge_verdict` that make an answer a guess: right or wrong, it cannot say.
+GUESSES = ("ambiguous", "sliding")
+
+
+def weak_edge_verdict(record: dict[str, Any], config: ReconstructionConfig) -> tuple[bool, str]:
+    """Whether a back-end answer (its transformation, `overlap`, `weakest_direction` and
+    `ambiguity` where it reports one) is kept as an edge, and why (the module's weak-edge
+    rule)."""
+    rules = config.registration
+    doubt = record.get("ambiguity")
+    if np.allclose(record["transformation"], np.identity(4)):
+        return False, "back-end returned the identity (no registration found)"
+    if record["overlap"] < rules.min_overlap_ratio:
+        return False, f"overlap {record['overlap']:.3f} < min_overlap_ratio {rules.min_overlap_ratio}"
+    if doubt is not None and doubt > rules.max_ambiguity:
+        return False, (f"ambiguous: another alignment puts {doubt:.2f} as much of the source "
+                       f"onto the target (ambiguity > max_ambiguity {rules.max_ambiguity})")
+    if record["weakest_direction"] < rules.min_weakest_direction:
+        return False, (f"sliding: the overlap pins one motion direction at "
+                       f"{record['weakest_direction']:.6f} (< min_weakest_direction "
+                       f"{rules.min_weakest_direction}), as a plane alone does")
+    return True, f"overlap {record['overlap']:.3f}"
+
+
 def register_loop_closure_pair(paths: Sequence[Path],
                                clouds: Sequence[o3d.geometry.PointCloud],
                                verification: Sequence[o3d.geometry.PointCloud], s: int, t: int,
@@ -106,21 +133,10 @@ def register_loop_closure_pair(paths: Sequence[Path],
     record = {"transformation": record["transformation"], "fitness": record["fitness"],
               "information": information, "overlap": overlap, "seconds": record.get("seconds"),
               **verdict, **confidence}
-    doubt = record.get("ambiguity")
-    if np.allclose(record["transformation"], np.identity(4)):
-        kept, reason = False, "back-end returned the identity (no registration found)"
-    elif record["overlap"] < config.registration.min_overlap_ratio:
-        kept, reason = False, (f"overlap {record['overlap']:.3f} < min_overlap_ratio "
-                               f"{config.registration.min_overlap_ratio}")
-    elif doubt is not None and doubt > config.registration.max_ambiguity:
-        kept, reason = False, (f"ambiguous: another alignment puts {doubt:.2f} as much of the "
-                               f"source onto the target (ambiguity > max_ambiguity "
-                               f"{config.registration.max_ambiguity})")
-    else:
-        kept, reason = True, f"overlap {record['overlap']:.3f}"
+    kept, reason = weak_edge_verdict(record, config)
     kind = "loop_closure" if t > s + 1 else "consecutive"
     return {**record, "source": s, "target": t, "kind": kind, "kept": kept, "reason": reason,
-            "guess": reason.startswith("ambiguous")}
+            "guess": reason.startswith(GUESSES)}
 
 
 def not_placed_reasons(n_nodes: int, nodes: Sequence[int], edges: Sequence[dict[str, Any]]
