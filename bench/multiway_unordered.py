@@ -86,6 +86,9 @@ REAL_SCENE, REAL_FRAGMENTS = "7-scenes-redkitchen", (0, 1, 4, 6, 7, 10)
 GT_CHECK_RADIUS = 0.0375       # metres: a point is aligned if a neighbour is this close
 TRUTH_FILE = "truth.json"      # in each set folder, beside cloud_bin_*.ply
 REGISTRATION_STAGES = ("registration", "optimization", "refinement")   # what the back-end drives
+# ATEs that differ by less are equal: the sets' poses are compared to 6 decimals and their
+# truth's ICP spread is a millimetre or more
+ATE_RESOLUTION = 1e-4
 
 
 @dataclass(frozen=True)
@@ -524,11 +527,16 @@ def common_ate(rows: Sequence[dict], truth: TruthSet) -> tuple[int, list[float]]
     return len(common), ates
 
 
-def ate_verdict(ours: float, theirs: float, spread: float | None) -> str:
-    """Whether an ATE `ours` is no higher than `theirs`, or higher by less than ICP moves the
-    set's own truth (`truth_icp_spread`): a difference nothing measured here can rank."""
-    if ours <= theirs:
+def ate_verdict(ours: float, theirs: float, oracle: float, spread: float | None) -> str:
+    """Whether an ATE `ours` is no higher than `theirs` (to ATE_RESOLUTION), or no higher
+    than the truth oracle's over the same fragments (`oracle`: perfect pair answers end
+    there, so a lower ATE is the pose graph's luck, not a better back-end's), or higher by
+    less than ICP moves the set's own truth (`truth_icp_spread`): a difference nothing
+    measured here can rank."""
+    if ours <= theirs + ATE_RESOLUTION:
         return "no higher"
+    if ours <= oracle + ATE_RESOLUTION:
+        return f"higher by {ours - theirs:.4f}, but no higher than the truth's"
     if spread is not None and ours - theirs <= spread:
         return f"higher by {ours - theirs:.4f}, less than the truth's ICP spread"
     return "HIGHER"
@@ -554,7 +562,7 @@ def verdicts(results: dict[str, dict]) -> list[str]:
                                                 if isinstance(n, int)) else "FEWER than")
         spread = entry.get("truth_icp_spread")
         shared = [f"{backend} {ours:.4f} against {theirs:.4f} over the {both} both place "
-                  f"(the truth {oracle:.4f}): {ate_verdict(ours, theirs, spread)}"
+                  f"(the truth {oracle:.4f}): {ate_verdict(ours, theirs, oracle, spread)}"
                   for backend, (both, (ours, theirs, oracle)) in entry.get("common_ate", {}).items()]
         lines.append(f"{name}: geotransformer places {learned} within tolerance, {verdict} "
                      f"{', '.join(f'{b} {n}' for b, n in others.items())} "

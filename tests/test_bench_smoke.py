@@ -177,6 +177,8 @@ def test_multiway_unordered_places_the_real_set_with_the_truth(tmp_path):
     entry = result["sets"]["real redkitchen"]
     assert {"ate_rmse", "wrong_edges_kept", "contradicted_wrong_edges_kept", "edges", "not_placed", "fragments_not_placed",
             "seconds", "registration_seconds"} <= set(entry["rows"]["fpfh-ransac"])
+    # 3DMatch's fragments disagree with their own poses by centimetres: ICP moves the truth
+    assert 0.005 < entry["truth_icp_spread"] < 0.2
     assert entry["about"]["chain"] and len(entry["about"]["chain_disagreement"]) == 9
     assert max(d["metres"] for d in entry["about"]["chain_disagreement"].values()) < 1e-6
 
