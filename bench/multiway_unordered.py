@@ -72,7 +72,7 @@ from pipelines.reconstruction.geometry_files import read_pose_graph, write_point
 from pipelines.reconstruction.icp import multiscale_icp  # noqa: E402
 from pipelines.reconstruction.inputs import read_fragment  # noqa: E402
 from pipelines.reconstruction.pipeline import REFINED_POSE_GRAPH_OPTIMIZED  # noqa: E402
-from pipelines.reconstruction.refinement import REFINE_ITERATIONS  # noqa: E402
+from pipelines.reconstruction.refinement import REFINE_ITERATIONS, refinement_scales  # noqa: E402
 from pipelines.synthetic import SynthConfig  # noqa: E402
 
 TRUTH = "truth (oracle)"
@@ -308,7 +308,7 @@ def truth_icp_spread(truth: TruthSet, config: dict) -> float:
             evaluation = o3d.pipelines.registration.evaluate_registration(
                 clouds[s], clouds[t], GT_CHECK_RADIUS, motion)
             if evaluation.fitness >= 0.1:
-                refined, _, _ = multiscale_icp(clouds[s], clouds[t], [voxel, voxel / 2, voxel / 4],
+                refined, _, _ = multiscale_icp(clouds[s], clouds[t], refinement_scales(voxel),
                                                REFINE_ITERATIONS, motion)
                 moves.append(pose_error(refined, motion, truth.centres[s])[0])
     return float(np.median(moves)) if moves else 0.0

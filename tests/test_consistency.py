@@ -147,5 +147,5 @@ def test_guesses_that_agree_with_the_placement_are_confirmed():
     edges = chain + guesses + [{**every[(0, 3)], "guess": True}]
     confirmed = confirmed_guesses(edges, _centres(6))
     assert list(confirmed) == [4]
-    assert confirmed[4].startswith("ambiguous, but it agrees with the placement that 5 kept edges")
+    assert confirmed[4].startswith("a guess, but it agrees with the placement that 5 kept edges")
     assert confirmed_guesses([{**e, "guess": False} for e in edges], _centres(6)) == {}

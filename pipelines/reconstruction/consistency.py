@@ -222,6 +222,14 @@ def bridges(n_nodes: int, pairs: set[tuple[int, int]],
     return found
 
 
+def _kept_hypotheses(edges: Sequence[dict[str, Any]], kept: dict[tuple[int, int], int],
+                     centres: Sequence[np.ndarray], tolerance: float) -> _Hypotheses:
+    """The consensus scorer of the `kept` edges (pair -> index into `edges`)."""
+    motions = {pair: np.asarray(edges[n]["transformation"], dtype=float) for pair, n in kept.items()}
+    overlaps = {pair: float(edges[n].get("overlap") or 0.0) for pair, n in kept.items()}
+    return _Hypotheses(len(centres), motions, overlaps, centres, tolerance)
+
+
 def contradicted_edges(edges: Sequence[dict[str, Any]], centres: Sequence[np.ndarray],
                        tolerance: float = CYCLE_TOLERANCE) -> dict[int, str]:
     """Indices into `edges` (the kept ones count; source -> target transformations between
@@ -230,9 +238,8 @@ def contradicted_edges(edges: Sequence[dict[str, Any]], centres: Sequence[np.nda
     kept = {(e["source"], e["target"]): n for n, e in enumerate(edges) if e["kept"]}
     if not kept:
         return {}
-    motions = {pair: np.asarray(edges[n]["transformation"], dtype=float) for pair, n in kept.items()}
-    overlaps = {pair: float(edges[n].get("overlap") or 0.0) for pair, n in kept.items()}
-    hypotheses = _Hypotheses(len(centres), motions, overlaps, centres, tolerance)
+    hypotheses = _kept_hypotheses(edges, kept, centres, tolerance)
+    motions = hypotheses.motions
     forest, agreeing = hypotheses.best()
     errors = hypotheses.deviations(forest.poses)
     rejected: dict[int, str] = {}
@@ -263,9 +270,7 @@ def confirmed_guesses(edges: Sequence[dict[str, Any]], centres: Sequence[np.ndar
     guesses = [n for n, e in enumerate(edges) if e.get("guess") and not e["kept"]]
     if not kept or not guesses:
         return {}
-    motions = {pair: np.asarray(edges[n]["transformation"], dtype=float) for pair, n in kept.items()}
-    overlaps = {pair: float(edges[n].get("overlap") or 0.0) for pair, n in kept.items()}
-    hypotheses = _Hypotheses(len(centres), motions, overlaps, centres, tolerance)
+    hypotheses = _kept_hypotheses(edges, kept, centres, tolerance)
     forest, agreeing = hypotheses.best()
     confirmed = {}
     for n in guesses:
@@ -275,7 +280,7 @@ def confirmed_guesses(edges: Sequence[dict[str, Any]], centres: Sequence[np.ndar
         implied = np.linalg.inv(forest.poses[t]) @ forest.poses[s]
         error = deviation(np.asarray(edges[n]["transformation"], dtype=float), implied, centres[s])
         if error <= hypotheses.limit(forest, (s, t)):
-            confirmed[n] = (f"ambiguous, but it agrees with the placement that {len(agreeing)} "
+            confirmed[n] = (f"a guess, but it agrees with the placement that {len(agreeing)} "
                             f"kept edges agree on (off by {error:.2f} m): confirmed")
     return confirmed
 

@@ -5,8 +5,8 @@ Divergence guard: ICP's result replaces `init` unless it fits worse by the trunc
 quadratic cost ICP minimises -- mean over source points of min(d, tau)^2, tau the finest
 correspondence distance -- and lies farther from `init` than CONVERGED_VOXELS finest voxels.
 That one number weighs inlier share and residual together, so a result that gives up a little
-fitness for a much lower residual counts as converged; and ICP that ends within a fraction of
-a voxel of its start has converged there, whatever the last digits of its cost say, so its
+fitness for a much lower residual counts as converged; and ICP that ends within a voxel of
+its start has converged there, whatever the last digits of its cost say, so its
 result does not depend on which nearby start it was given (docs/design.md, "ICP divergence
 guard").
 """

@@ -28,6 +28,11 @@ reg = o3d.pipelines.registration
 REFINE_ITERATIONS = [50, 30, 14]
 
 
+def refinement_scales(voxel: float) -> list[float]:
+    """The voxel sizes of refinement's multi-scale ICP, coarse to fine."""
+    return [voxel, voxel / 2, voxel / 4]
+
+
 def discover_loop_closures(clouds: Sequence[o3d.geometry.PointCloud], optimized: reg.PoseGraph,
                            config: ReconstructionConfig) -> list[tuple[int, int]]:
     """Node pairs (s < t) without an edge in `optimized` whose clouds, placed by its poses,
@@ -67,7 +72,7 @@ def refine_pose_graph(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Point
     motion was kept (see `multiscale_icp`).
     """
     voxel = config.registration.voxel_size
-    scales = [voxel, voxel / 2, voxel / 4]
+    scales = refinement_scales(voxel)
     settings = {"voxel_sizes": scales, "iterations": REFINE_ITERATIONS,
                 "icp_method": config.refinement.icp_method, **ICP_RULES}
     edges = [(e.source_node_id, e.target_node_id, e.uncertain,
