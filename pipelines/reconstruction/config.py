@@ -172,6 +172,10 @@ class RefinementSettings(_Section):
     # refinement also registers, by ICP, pairs that overlap by min_overlap_ratio under the
     # optimised poses (refinement.py); off by default (docs/design.md)
     discover_loop_closures: bool = setting(False, "bool", ("refinement",), open3d=False)
+    # fragment folders: a last pass registers, by ICP from the refined placement, every pair
+    # of placed fragments that overlaps by min_overlap_ratio there, and optimises again, so
+    # that the result no longer depends on which edges the back-end found (refinement.py)
+    refine_from_placement: bool = setting(True, "bool", ("refinement",), open3d=False)
 
 
 @dataclass(frozen=True)

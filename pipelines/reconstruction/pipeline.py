@@ -6,7 +6,8 @@ in order:
 - optimization  global LM optimisation with line processes
 - refinement    multi-scale (coloured) ICP of every kept edge (and, with
                 `discover_loop_closures`, of the pairs the optimised poses overlap), second
-                optimisation
+                optimisation; fragment folders then ICP every pair that overlaps under
+                that placement, from it, and optimise a third time
 - frames        (RGB-D input, `frame_level_optimization`) a frame-level pose graph in which
                 fragments bend where the fragment edges say so, those edges then checked
                 frame by frame and the graph solved again (`frame_level/`)
@@ -60,7 +61,7 @@ PAIR_CACHE = "cache/pairs"
 PIPELINE_VERSION = "2"
 # Per stage, bumped when that stage's results change for the same settings, so that runs made
 # before resume from the stage before it.
-STAGE_VERSIONS = {"fragments": 6, "registration": 8, "refinement": 2, "frames": 6}
+STAGE_VERSIONS = {"fragments": 6, "registration": 8, "refinement": 3, "frames": 6}
 
 class _Run:
     """State shared by the stages of one `reconstruct` call."""
@@ -283,8 +284,32 @@ def refine(run: _Run) -> dict[str, Any]:
         summary["edges_off_placement"] = _drop_edges_off_placement(run, refined, optimized,
                                                                    clouds)
         if summary["edges_off_placement"]:
-            optimization, _ = _optimize_graph(run, refined, REFINED_POSE_GRAPH_OPTIMIZED)
+            optimization, optimized = _optimize_graph(run, refined, REFINED_POSE_GRAPH_OPTIMIZED)
+        if run.config.refinement.refine_from_placement:
+            optimization, summary["from_placement"] = _refine_from_placement(run, optimized,
+                                                                             clouds)
     return {**summary, **optimization}
+
+
+def _refine_from_placement(run: _Run, placed: o3d.pipelines.registration.PoseGraph,
+                           clouds: Sequence[o3d.geometry.PointCloud]
+                           ) -> tuple[dict[str, Any], dict[str, Any]]:
+    """Fragment folders' last pass (`refine_from_placement`): each edge of the refined
+    placement `placed`, and each pair that overlaps under its poses (added as uncertain
+    edges), registered by ICP from those poses; written as the refined graph and optimised.
+    Returns the optimisation's counts and the pass's own (edges refined, pairs added, ICP
+    kept its start)."""
+    added = discover_loop_closures(clouds, placed, run.config)
+    with run.bar("refinement from the placement", len(placed.edges) + len(added)) as bar:
+        refined, diverged = refine_pose_graph([run.fragment_paths[i] for i in run.graph_nodes],
+                                              clouds, placed, run.config, run.cache, added,
+                                              lambda: bar.update())
+    write_pose_graph(run.out / REFINED_POSE_GRAPH, refined)
+    optimization, _ = _optimize_graph(run, refined, REFINED_POSE_GRAPH_OPTIMIZED)
+    return optimization, {"edges_refined": len(refined.edges),
+                          "pairs_added": [[run.graph_nodes[s], run.graph_nodes[t]]
+                                          for s, t in added],
+                          "icp_kept_initial": diverged}
 
 
 def _drop_edges_off_placement(run: _Run, refined: o3d.pipelines.registration.PoseGraph,

@@ -9,6 +9,13 @@ registered by the same ICP from the optimised poses, as uncertain edges. That is
 default: the extra edges are rigid fits to fragments bent inside, and they make most held-out
 runs worse (docs/design.md, "Loop-closure discovery"). The refined graph keeps the optimised
 node poses as its starting point and is optimised a second time.
+
+Fragment folders end with a pass from the placement (`refine_from_placement`, on by default):
+every edge and every pair that overlaps under the refined placement, registered by the same
+ICP from that placement (by then no longer a compromise of pairwise answers), then optimised. Wherever
+two back-ends place the same fragments within ICP's reach of each other, they end at the same
+poses: the last millimetres no longer depend on which pairs the back-end answered, or how
+closely.
 """
 from __future__ import annotations
 
@@ -95,3 +102,4 @@ def refine_pose_graph(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Point
                                                record["information"], uncertain=uncertain))
         on_edge()
     return refined, diverged
+
