@@ -4,10 +4,14 @@ from __future__ import annotations
 import numpy as np
 import open3d as o3d
 import pytest
+from conftest import require_shared
+from scipy.spatial.transform import Rotation
 
 from pipelines.reconstruction import load_config
 from pipelines.reconstruction.icp import icp_diverged, multiscale_icp, truncated_cost
+from pipelines.reconstruction.motions import deviation
 from pipelines.reconstruction.pair_cache import PairCache
+from pipelines.reconstruction.pipeline import optimize_global_pose_graph
 from pipelines.reconstruction.refinement import discover_loop_closures, refine_pose_graph
 
 reg = o3d.pipelines.registration
@@ -140,3 +144,55 @@ def test_edges_refine_from_their_own_motion_when_asked(tmp_path):
     np.testing.assert_allclose(np.asarray(from_edges.edges[0].transformation), np.identity(4),
                                atol=2e-3)
     assert np.linalg.norm(np.asarray(from_poses.edges[0].transformation)[:3, 3]) > 0.05
+
+
+def _real_fragments_0_1_4(tmp_path):
+    """Real 3DMatch redkitchen fragments 0, 1, 4 (../shared's validation pairs 0-1 and 0-4),
+    written as PLY files, and their true poses (fragment 0's frame)."""
+    folders = [require_shared("data", "real_validation", f"7-scenes-redkitchen_0-{k}")
+               for k in (1, 4)]
+    points = [np.load(folders[0] / "target.npy")] + [np.load(f / "source.npy") for f in folders]
+    poses = [np.identity(4)] + [np.loadtxt(f / "gt.txt") for f in folders]
+    clouds, paths = [], []
+    for i, array in enumerate(points):
+        clouds.append(o3d.geometry.PointCloud(o3d.utility.Vector3dVector(array)))
+        paths.append(tmp_path / f"cloud_bin_{i}.ply")
+        o3d.io.write_point_cloud(str(paths[-1]), clouds[-1])
+    return clouds, paths, poses
+
+
+def test_refinement_from_the_placement_ends_where_it_ends_whatever_the_start(tmp_path):
+    """Fragment folders' last pass (pipeline `refine_from_placement`): two placements of the
+    same three real fragments, each fragment up to 1.5 cm per axis and a degree from the
+    truth, as two back-ends' answers are (4-6 cm apart by `deviation`), each with edges 0-1
+    and 0-4 only. The pass finds the pair 1-4 they overlap on, and after ICP from each
+    placement and the optimisation the two end within a millimetre of each other (0.02-0.05
+    mm on this data)."""
+    clouds, paths, truth = _real_fragments_0_1_4(tmp_path)
+    config = load_config(None, {"icp_method": "point_to_plane"})
+    centres = [np.asarray(c.get_center()) for c in clouds]
+    rng = np.random.default_rng(4)
+    ends, starts = [], []
+    for start in range(2):
+        poses = [truth[0]] + [_nudged(pose, rng) for pose in truth[1:]]
+        placed = _graph(poses, [(1, 0), (2, 0)])
+        added = discover_loop_closures(clouds, placed, config)
+        assert added == [(1, 2)]
+        refined, _ = refine_pose_graph(paths, clouds, placed, config,
+                                       PairCache(tmp_path / f"cache{start}"), added)
+        ended = optimize_global_pose_graph(refined, config)
+        starts.append(poses)
+        ends.append([np.linalg.inv(np.asarray(ended.nodes[0].pose)) @ np.asarray(n.pose)
+                     for n in ended.nodes])
+    for k in (1, 2):
+        assert deviation(starts[0][k], starts[1][k], centres[k]) > 0.01
+        assert deviation(ends[0][k], ends[1][k], centres[k]) < 0.001
+
+
+def _nudged(pose: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """`pose` moved by up to 1.5 cm along each axis and turned by about a degree."""
+    axis = rng.normal(size=3)
+    nudge = np.identity(4)
+    nudge[:3, :3] = Rotation.from_rotvec(np.radians(1.0) * axis / np.linalg.norm(axis)).as_matrix()
+    nudge[:3, 3] = rng.uniform(-0.015, 0.015, 3)
+    return nudge @ pose
