@@ -202,3 +202,20 @@ def test_coarse_matching_prints_backbone_transformer_and_chance_per_set(one_real
     for row in rows:
         assert all(0.0 <= value <= 1.0 for value in numbers(row[3:]))
     assert [row[3:] for row in rows[:3]] == [row[3:] for row in rows[3:]]   # the same pair
+
+
+def test_truth_fit_finds_the_real_sets_truth_centimetres_off_its_geometry(tmp_path):
+    """bench/truth_fit.py on the real fragment set: a row per overlapping pair, and the
+    finding the unordered benchmark's verdicts rest on: every ICP variant moves 3DMatch's
+    truth by centimetres (median above 2 cm) to where the clouds fit better on most pairs,
+    and the variants end within a centimetre of each other (median)."""
+    out = run_bench("truth_fit.py", "--real", require_shared("data", "real_validation"),
+                    "--work", tmp_path)
+    rows = table_rows(out, "| pair |")
+    assert len(rows) >= 10
+    variants = re.findall(rf"moves the truth by ({NUMBER}) cm .* on ([0-9]+) pairs", out)
+    assert len(variants) == 3
+    for median_cm, better in variants:
+        assert float(median_cm) > 2.0 and int(better) > len(rows) // 2
+    [apart] = re.findall(rf"the three ends lie within ({NUMBER}) cm of each other", out)
+    assert float(apart) < 1.0
