@@ -9,10 +9,12 @@ from scipy.spatial.transform import Rotation
 
 from pipelines.reconstruction import load_config
 from pipelines.reconstruction.icp import icp_diverged, multiscale_icp, truncated_cost
+from pipelines.reconstruction.information import adjoint
 from pipelines.reconstruction.motions import deviation
 from pipelines.reconstruction.pair_cache import PairCache
 from pipelines.reconstruction.pipeline import optimize_global_pose_graph
 from pipelines.reconstruction.refinement import discover_loop_closures, refine_pose_graph
+from pipelines.reconstruction.registration import pair_verdict, verification_clouds
 
 reg = o3d.pipelines.registration
 
@@ -180,7 +182,7 @@ def test_refinement_from_the_placement_ends_where_it_ends_whatever_the_start(tmp
         assert added == [(1, 2)]
         refined, _ = refine_pose_graph(paths, clouds, placed, config,
                                        PairCache(tmp_path / f"cache{start}"), added)
-        ended = optimize_global_pose_graph(refined, config)
+        ended = optimize_global_pose_graph(refined, config, fragment_folder=True)
         starts.append(poses)
         ends.append([np.linalg.inv(np.asarray(ended.nodes[0].pose)) @ np.asarray(n.pose)
                      for n in ended.nodes])
@@ -196,3 +198,51 @@ def _nudged(pose: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     nudge[:3, :3] = Rotation.from_rotvec(np.radians(1.0) * axis / np.linalg.norm(axis)).as_matrix()
     nudge[:3, 3] = rng.uniform(-0.015, 0.015, 3)
     return nudge @ pose
+
+
+def test_a_fragment_folders_solve_does_not_depend_on_the_fragments_frames(tmp_path):
+    """Three real fragments with ICP edges that disagree by centimetres (refined from the
+    truth), solved once in their own frames and once with each fragment moved by a random
+    rotation and up to 3 m (edges and their information carried into the new frames
+    exactly): a fragment folder's solve weighs the information where Open3D measures the
+    residual, and ends at the same relative poses (within 0.1 mm, the node poses' rounding);
+    weighed as stored, as an RGB-D sequence's graph is, the frames move the result by about a
+    centimetre (0.9-1.6 cm here)."""
+    clouds, _, truth = _real_fragments_0_1_4(tmp_path)
+    config = load_config(None, {"icp_method": "point_to_plane"})
+    voxel = config.registration.voxel_size
+    verification = verification_clouds(clouds, voxel)
+    rng = np.random.default_rng(7)
+    moves = [_moved_anywhere(rng) for _ in clouds]
+    own, moved = reg.PoseGraph(), reg.PoseGraph()
+    for pose, move in zip(truth, moves):
+        own.nodes.append(reg.PoseGraphNode(pose))
+        moved.nodes.append(reg.PoseGraphNode(pose @ np.linalg.inv(move)))
+    for s, t in ((1, 0), (2, 0), (2, 1)):
+        start = np.linalg.inv(truth[t]) @ truth[s]
+        edge, _, _ = multiscale_icp(clouds[s], clouds[t], [voxel, voxel / 2, voxel / 4],
+                                    [50, 30, 14], start, "point_to_plane")
+        hessian = pair_verdict(verification[s], verification[t], edge, voxel)[0]
+        back = np.linalg.inv(adjoint(moves[t]))
+        own.edges.append(reg.PoseGraphEdge(s, t, edge, hessian, uncertain=True))
+        moved.edges.append(reg.PoseGraphEdge(s, t, moves[t] @ edge @ np.linalg.inv(moves[s]),
+                                             back.T @ hessian @ back, uncertain=True))
+    centres = [np.asarray(c.get_center()) for c in clouds]
+    for fragment_folder, agree in ((True, lambda gap: gap < 1e-4), (False, lambda gap: gap > 5e-3)):
+        a = optimize_global_pose_graph(own, config, fragment_folder)
+        b = optimize_global_pose_graph(moved, config, fragment_folder)
+        gaps = []
+        for s, t in ((1, 0), (2, 0), (2, 1)):
+            in_own = np.linalg.inv(np.asarray(a.nodes[t].pose)) @ np.asarray(a.nodes[s].pose)
+            in_moved = np.linalg.inv(np.asarray(b.nodes[t].pose)) @ np.asarray(b.nodes[s].pose)
+            gaps.append(deviation(in_own, np.linalg.inv(moves[t]) @ in_moved @ moves[s],
+                                  centres[s]))
+        assert agree(max(gaps)), (fragment_folder, gaps)
+
+
+def _moved_anywhere(rng: np.random.Generator) -> np.ndarray:
+    """A uniformly random rotation and a translation of up to 3 m per axis."""
+    move = np.identity(4)
+    move[:3, :3] = Rotation.random(random_state=rng).as_matrix()
+    move[:3, 3] = rng.uniform(-3.0, 3.0, 3)
+    return move

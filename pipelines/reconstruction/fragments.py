@@ -21,7 +21,6 @@ import open3d as o3d
 
 from .config import ReconstructionConfig
 from .geometry_files import read_pose_graph, write_point_cloud, write_pose_graph
-from .information import pose_graph_information
 from .inputs import RGBDSequence, read_frame
 from .odometry import CheckedOdometry
 from .optimization import count_loop_closures, optimize_pose_graph, relative_pose
@@ -130,22 +129,13 @@ def optimize_fragment_pose_graph(pose_graph: reg.PoseGraph,
 
     The edges hold target-side Hessians (RGB-D odometry, ICP), as Open3D's reconstruction
     system stores them; the optimiser weighs each edge by its Hessian in Open3D's residual
-    convention (`pose_graph_information`), as the frame-level graph does, which bends the
+    convention (`reexpress_information`), as the frame-level graph does, which bends the
     fragments slightly less (docs/design.md, "Information in the pose graph's convention").
     The result keeps the stored Hessians of the edges the line process kept."""
-    converted = reg.PoseGraph(pose_graph)
-    for edge in converted.edges:
-        edge.information = pose_graph_information(np.asarray(edge.information),
-                                                  np.asarray(edge.transformation))
-    optimized = optimize_pose_graph(converted, config.odometry.depth_diff_max,
-                                    config.fragments.preference_loop_closure_odometry,
-                                    config.optimization.edge_prune_threshold)
-    originals = iter(pose_graph.edges)    # pruning keeps the order of the kept edges
-    for edge in optimized.edges:
-        original = next(e for e in originals if (e.source_node_id, e.target_node_id)
-                        == (edge.source_node_id, edge.target_node_id))
-        edge.information = original.information
-    return optimized
+    return optimize_pose_graph(pose_graph, config.odometry.depth_diff_max,
+                               config.fragments.preference_loop_closure_odometry,
+                               config.optimization.edge_prune_threshold,
+                               reexpress_information=True)
 
 
 def make_fragment(sequence: RGBDSequence, fragment_id: int, frames: range,

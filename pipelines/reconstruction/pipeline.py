@@ -61,7 +61,8 @@ PAIR_CACHE = "cache/pairs"
 PIPELINE_VERSION = "2"
 # Per stage, bumped when that stage's results change for the same settings, so that runs made
 # before resume from the stage before it.
-STAGE_VERSIONS = {"fragments": 6, "registration": 8, "refinement": 3, "frames": 6}
+STAGE_VERSIONS = {"fragments": 6, "registration": 8, "optimization": 2, "refinement": 4,
+                  "frames": 6}
 
 class _Run:
     """State shared by the stages of one `reconstruct` call."""
@@ -238,13 +239,19 @@ def register(run: _Run) -> dict[str, Any]:
 
 
 def optimize_global_pose_graph(graph: o3d.pipelines.registration.PoseGraph,
-                               config: ReconstructionConfig
+                               config: ReconstructionConfig, fragment_folder: bool = False
                                ) -> o3d.pipelines.registration.PoseGraph:
     """A global (fragment-level) pose graph optimised with the "optimization" settings (the
-    "refinement" stage's second optimisation uses them too)."""
+    "refinement" stage's optimisations use them too). A fragment folder's fragments lie in
+    arbitrary frames, metres and any angle apart, so its optimiser weighs the information in
+    Open3D's residual convention (`reexpress_information`), which makes the result
+    independent of those frames; an RGB-D sequence's fragments start at nearby cameras, and
+    keep Open3D's reconstruction system's weighing (docs/design.md, "Information in the pose
+    graph's convention")."""
     return optimize_pose_graph(graph, 1.4 * config.registration.voxel_size,
                                config.optimization.preference_loop_closure_registration,
-                               config.optimization.edge_prune_threshold)
+                               config.optimization.edge_prune_threshold,
+                               reexpress_information=fragment_folder)
 
 
 def _optimize(run: _Run, source: str, target: str) -> dict[str, Any]:
@@ -256,7 +263,8 @@ def _optimize_graph(run: _Run, graph: o3d.pipelines.registration.PoseGraph, targ
                     ) -> tuple[dict[str, Any], o3d.pipelines.registration.PoseGraph]:
     """`graph` optimised and written to `target`: the counts (edges in and out, loop
     closures pruned) and the optimised graph."""
-    optimized = optimize_global_pose_graph(graph, run.config)
+    optimized = optimize_global_pose_graph(graph, run.config,
+                                           isinstance(run.source, FragmentSet))
     write_pose_graph(run.out / target, optimized)
     return ({"edges_in": len(graph.edges), "edges_out": len(optimized.edges),
              "loop_closures_pruned": count_loop_closures(graph) - count_loop_closures(optimized)},
