@@ -13,9 +13,10 @@ measures an edge's residual in the source's coordinates instead (the linearised
 T^-1 X_t^-1 X_s, checked in tests/test_information.py), so the Hessian re-expressed there,
 Ad(T)^T H Ad(T) (`pose_graph_information`), is what its optimiser should weigh. Open3D's
 reconstruction system passes H itself: harmless between nearby frames, not between
-fragments metres apart. Stored pose graphs hold H. The fragment-level pose graphs are
-optimised with H, as Open3D does; the "fragments" stage's fragment optimisation and the
-frame-level graph (`frame_level/graph.py`) weigh the re-expressed Hessian (docs/design.md,
+fragments metres apart. Stored pose graphs hold H. An RGB-D sequence's fragment-level pose
+graphs are optimised with H, as Open3D does; the "fragments" stage's fragment optimisation,
+the frame-level graph (`frame_level/graph.py`) and a fragment folder's pose graphs, whose
+fragments lie in arbitrary frames, weigh the re-expressed Hessian (docs/design.md,
 "Information in the pose graph's convention").
 """
 from __future__ import annotations
