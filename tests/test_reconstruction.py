@@ -273,6 +273,9 @@ def test_fragment_folder_input_skips_stage_one(run, tmp_path):
     # the last pass ICPs every pair the placement overlaps, from it (refine_from_placement)
     last_pass = report["stages"]["refinement"]["from_placement"]
     assert last_pass["edges_refined"] >= 2 and last_pass["icp_kept_initial"] == 0
+    without = reconstruct(folder, tmp_path / "without", {**CONFIG, "render_preview": False,
+                                                         "refine_from_placement": False})
+    assert "from_placement" not in without["stages"]["refinement"]
     assert not_placed["reason"].startswith("no pair of it passed the weak-edge rule (best: ")
     entries = read_trajectory_log(tmp_path / "out" / "scene" / "trajectory.log")
     assert [meta[0] for meta, _ in entries] == [0, 2, 3]

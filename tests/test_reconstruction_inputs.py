@@ -253,7 +253,7 @@ def test_config_defaults_aliases_and_errors(tmp_path):
         load_config(None, {"global_registration": "icp"})
     with pytest.raises(ValueError, match="n_frames_per_fragment"):
         load_config(None, {"n_frames_per_fragment": 0})
-    for key in ("discover_loop_closures", "frame_level_optimization"):
+    for key in ("discover_loop_closures", "refine_from_placement", "frame_level_optimization"):
         with pytest.raises(ValueError, match=f"{key}.*true or false"):
             load_config(None, {key: "yes"})
     for depth_max in ("far", -1.0):
