@@ -11,7 +11,7 @@ import pytest
 from click.testing import CliRunner
 
 from cli import main
-from conftest import blank_depth
+from conftest import blank_depth, require_shared
 from pipelines import reconstruct
 from pipelines.reconstruction.cli import metres_or_auto
 from pipelines.reconstruction.config import (DEFAULT_CONFIG, STAGE_SETTINGS,
@@ -225,6 +225,24 @@ def test_fragment_with_no_finite_point_is_a_clear_error_and_nothing_is_written(t
     assert result.exit_code == 2, result.output
     assert "cloud_bin_1.ply: only 0 of 2000 points have finite coordinates" in result.output
     assert not (tmp_path / "out").exists()
+
+
+def test_fragments_in_millimetres_are_a_clear_error_and_nothing_is_written(tmp_path):
+    """Two real fragments written in millimetres: the run names the first file and the unit,
+    and writes nothing; with a voxel_size to suit them (5 units) the same files pass."""
+    folder = require_shared("data", "real_validation", "7-scenes-redkitchen_0-1")
+    fragments = tmp_path / "fragments"
+    fragments.mkdir()
+    for i, name in enumerate(("target.npy", "source.npy")):
+        points = np.load(folder / name) * 1000.0
+        o3d.io.write_point_cloud(str(fragments / f"cloud_bin_{i}.ply"),
+                                 o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)))
+    result = CliRunner().invoke(main, ["reconstruct", str(fragments), "--out",
+                                       str(tmp_path / "out"), "--quiet"])
+    assert result.exit_code == 2, result.output
+    assert "cloud_bin_0.ply spans" in result.output and "looks like millimetres" in result.output
+    assert not (tmp_path / "out").exists()
+    assert discover_input(fragments, load_config(None, {"voxel_size": 5.0})).files
 
 
 def test_fragment_folder_natural_order(tmp_path):

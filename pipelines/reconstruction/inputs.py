@@ -32,6 +32,9 @@ PLAUSIBLE_MEDIAN_DEPTH = (0.2, 15.0)
 # Warn when more of the first view than this lies beyond depth_max (set, or chosen by "auto"
 # for the whole sequence); the warning suggests a value for this view.
 FAR_DEPTH_SHARE = 0.5
+# A fragment wider than this many voxels is in another unit than metres (a 4 m room in
+# millimetres is 80 000 voxels of 5 cm across); 1 km at the default voxel.
+MAX_VOXELS_ACROSS = 20_000
 LAYOUT_HELP = ("expected an RGB-D folder (color/ or image/ with depth/, JPEG/PNG, optional "
                "camera_intrinsic.json) or a folder of fragment point clouds (*.ply)")
 
@@ -259,6 +262,19 @@ def discover_fragments(root: str | Path) -> FragmentSet:
     return FragmentSet(root, tuple(files), tuple(read_fragment(path) for path in files))
 
 
+def _check_fragment_units(fragments: FragmentSet, voxel: float) -> None:
+    """ValueError naming the first fragment wider than MAX_VOXELS_ACROSS voxels: fragments are
+    read in metres, and such a one is in millimetres (or a survey too large for `voxel`)."""
+    for path, cloud in zip(fragments.files, fragments.clouds):
+        span = float(np.max(cloud.get_max_bound() - cloud.get_min_bound()))
+        if span / voxel > MAX_VOXELS_ACROSS:
+            raise ValueError(
+                f"{path} spans {span:.0f} units, {span / voxel:.0f} voxels of voxel_size "
+                f"{voxel} across: fragments are read in metres, and this looks like "
+                f"millimetres (a room spans 3-10 m); convert the fragments to metres, or, for a "
+                f"survey this large, raise voxel_size")
+
+
 def discover_input(root: str | Path, config: ReconstructionConfig) -> RGBDSequence | FragmentSet:
     """Classify and validate INPUT as an RGB-D sequence or a fragment folder."""
     root = Path(root)
@@ -267,7 +283,9 @@ def discover_input(root: str | Path, config: ReconstructionConfig) -> RGBDSequen
     if (root / "depth").is_dir():
         return discover_rgbd_sequence(root, config)
     if any(root.glob("*.ply")):
-        return discover_fragments(root)
+        fragments = discover_fragments(root)
+        _check_fragment_units(fragments, config.registration.voxel_size)
+        return fragments
     if not any(root.iterdir()):
         raise ValueError(f"input folder {root} is empty; {LAYOUT_HELP}")
     raise ValueError(f"input folder {root} has no depth/ folder and no *.ply files; "
