@@ -227,6 +227,24 @@ def test_fragment_with_no_finite_point_is_a_clear_error_and_nothing_is_written(t
     assert not (tmp_path / "out").exists()
 
 
+def test_a_fragment_too_small_to_register_is_a_clear_error_and_nothing_is_written(tmp_path):
+    """A 5-point fragment beside two real ones: every back-end needs 16 points, so the run
+    names the file before it writes anything, whichever back-end it would use."""
+    folder = require_shared("data", "real_validation", "7-scenes-redkitchen_0-1")
+    fragments = tmp_path / "fragments"
+    fragments.mkdir()
+    for i, points in enumerate((np.load(folder / "target.npy"), np.load(folder / "source.npy"),
+                                np.random.default_rng(0).random((5, 3)))):
+        o3d.io.write_point_cloud(str(fragments / f"cloud_bin_{i}.ply"),
+                                 o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points)))
+    for backend in ("geotransformer", "fpfh-ransac"):
+        result = CliRunner().invoke(main, ["reconstruct", str(fragments), "--out",
+                                           str(tmp_path / "out"), "--backend", backend, "--quiet"])
+        assert result.exit_code == 2, result.output
+        assert "cloud_bin_2.ply has only 5 points" in result.output, result.output
+        assert not (tmp_path / "out").exists()
+
+
 def test_fragments_in_millimetres_are_a_clear_error_and_nothing_is_written(tmp_path):
     """Two real fragments written in millimetres: the run names the first file and the unit,
     and writes nothing; with a voxel_size to suit them (5 units) the same files pass."""
@@ -246,7 +264,7 @@ def test_fragments_in_millimetres_are_a_clear_error_and_nothing_is_written(tmp_p
 
 
 def test_fragment_folder_natural_order(tmp_path):
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.random.rand(10, 3)))
+    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.random.rand(20, 3)))
     for i in (10, 2, 1):
         o3d.io.write_point_cloud(str(tmp_path / f"cloud_bin_{i}.ply"), cloud)
     found = discover_input(tmp_path, load_config())

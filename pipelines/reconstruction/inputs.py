@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import open3d as o3d
 
+from o3d_geotr.api import MIN_INPUT_POINTS
 from o3d_geotr.inputs import finite_cloud
 from pipelines.ply_files import check_ply_complete
 
@@ -257,9 +258,15 @@ def discover_fragments(root: str | Path) -> FragmentSet:
         found = f"only {files[0]}" if files else "no *.ply file"
         raise ValueError(f"{root} holds {found}; multiway registration needs at least two "
                          "fragment point clouds")
-    # Read before anything is written: a cut-short file or one without a finite point stops
-    # the run, and the run uses these clouds.
-    return FragmentSet(root, tuple(files), tuple(read_fragment(path) for path in files))
+    # Read before anything is written: a cut-short file, one without a finite point or one
+    # too small to register stops the run, and the run uses these clouds.
+    clouds = tuple(read_fragment(path) for path in files)
+    for path, cloud in zip(files, clouds):
+        if len(cloud.points) < MIN_INPUT_POINTS:
+            raise ValueError(f"{path} has only {len(cloud.points)} points; registering a "
+                             f"fragment needs at least {MIN_INPUT_POINTS}: remove it from the "
+                             f"folder or merge it into a neighbouring fragment")
+    return FragmentSet(root, tuple(files), clouds)
 
 
 def _check_fragment_units(fragments: FragmentSet, voxel: float) -> None:
