@@ -174,7 +174,7 @@ class RefinementSettings(_Section):
     discover_loop_closures: bool = setting(False, "bool", ("refinement",), open3d=False)
     # fragment folders: a last pass registers, by ICP from the refined placement, every pair
     # of placed fragments that overlaps by min_overlap_ratio there, and optimises again, so
-    # that the result no longer depends on which edges the back-end found (refinement.py)
+    # that the result does not depend on which edges the back-end found (refinement.py)
     refine_from_placement: bool = setting(True, "bool", ("refinement",), open3d=False)
 
 
