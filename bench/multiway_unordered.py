@@ -84,6 +84,7 @@ LOMATCH_OVERLAP = SynthConfig.lomatch_overlap
 OFFSET_METRES = 3.0            # random frames: translation uniform in [-3, 3] m per axis
 REAL_SCENE, REAL_FRAGMENTS = "7-scenes-redkitchen", (0, 1, 4, 6, 7, 10)
 GT_CHECK_RADIUS = 0.0375       # metres: a point is aligned if a neighbour is this close
+TRUTH_OVERLAP = 0.1            # share of a source aligned under the truth: the pair overlaps
 TRUTH_FILE = "truth.json"      # in each set folder, beside cloud_bin_*.ply
 REGISTRATION_STAGES = ("registration", "optimization", "refinement")   # what the back-end drives
 # ATEs that differ by less are equal: the sets' poses are compared to 6 decimals and their
@@ -115,7 +116,7 @@ def points_digest(cloud: o3d.geometry.PointCloud) -> str:
 def load_set(folder: Path) -> TruthSet:
     """Read a set written by `write_set`: its truth and its fragments as the pipeline reads them."""
     truth = json.loads((folder / TRUTH_FILE).read_text())
-    clouds = [read_fragment(folder / f"cloud_bin_{k}.ply") for k in range(len(truth["poses"]))]
+    clouds = set_clouds(folder, len(truth["poses"]))
     return TruthSet(truth["name"], folder, [np.array(p) for p in truth["poses"]],
                     [np.asarray(c.points).mean(axis=0) for c in clouds],
                     {points_digest(c): k for k, c in enumerate(clouds)}, truth["about"])
@@ -294,24 +295,34 @@ def pose_error(estimate: np.ndarray, truth: np.ndarray, centre: np.ndarray) -> t
 
 def truth_icp_spread(truth: TruthSet, config: dict) -> float:
     """Median distance (metres, at the source's centroid) by which the refinement's ICP moves
-    the true relative pose of the set's pairs that overlap (a tenth of the source within
-    GT_CHECK_RADIUS under the truth): how far the fragments' own geometry disagrees with
+    the true relative pose of the set's pairs that overlap (`overlapping_pairs`): how far the fragments' own geometry disagrees with
     their truth. A real set's poses come from the sensor's tracking and its fragments are
     fused with them, so both carry centimetres of error; an ATE below this spread cannot tell
     a back-end from the truth."""
     voxel = load_config(None, config).registration.voxel_size
-    clouds = [read_fragment(truth.folder / f"cloud_bin_{k}.ply") for k in range(len(truth.poses))]
+    clouds = set_clouds(truth.folder, len(truth.poses))
     moves = []
-    for s in range(len(clouds)):
-        for t in range(s + 1, len(clouds)):
-            motion = truth.relative(s, t)
-            evaluation = o3d.pipelines.registration.evaluate_registration(
-                clouds[s], clouds[t], GT_CHECK_RADIUS, motion)
-            if evaluation.fitness >= 0.1:
-                refined, _, _ = multiscale_icp(clouds[s], clouds[t], refinement_scales(voxel),
-                                               REFINE_ITERATIONS, motion)
-                moves.append(pose_error(refined, motion, truth.centres[s])[0])
+    for s, t in overlapping_pairs(truth, clouds):
+        motion = truth.relative(s, t)
+        refined, _, _ = multiscale_icp(clouds[s], clouds[t], refinement_scales(voxel),
+                                       REFINE_ITERATIONS, motion)
+        moves.append(pose_error(refined, motion, truth.centres[s])[0])
     return float(np.median(moves)) if moves else 0.0
+
+
+def set_clouds(folder: Path, count: int) -> list[o3d.geometry.PointCloud]:
+    """A set's fragments cloud_bin_0 .. cloud_bin_{count - 1}, as the pipeline reads them."""
+    return [read_fragment(folder / f"cloud_bin_{k}.ply") for k in range(count)]
+
+
+def overlapping_pairs(truth: TruthSet, clouds: Sequence[o3d.geometry.PointCloud]
+                      ) -> list[tuple[int, int]]:
+    """The pairs (s < t) whose truth puts at least TRUTH_OVERLAP of s within GT_CHECK_RADIUS
+    of t."""
+    return [(s, t) for s in range(len(clouds)) for t in range(s + 1, len(clouds))
+            if o3d.pipelines.registration.evaluate_registration(
+                clouds[s], clouds[t], GT_CHECK_RADIUS, truth.relative(s, t)).fitness
+            >= TRUTH_OVERLAP]
 
 
 def make_real_sets(work: Path, real: Path, seed: int) -> list[Path]:

@@ -24,10 +24,10 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "bench"))
 
-from multiway_unordered import GT_CHECK_RADIUS, load_set, make_real_sets, pose_error  # noqa: E402
+from multiway_unordered import (load_set, make_real_sets, overlapping_pairs, pose_error,  # noqa: E402
+                                set_clouds)
 from pipelines.reconstruction.config import load_config  # noqa: E402
 from pipelines.reconstruction.icp import multiscale_icp  # noqa: E402
-from pipelines.reconstruction.inputs import read_fragment  # noqa: E402
 from pipelines.reconstruction.refinement import REFINE_ITERATIONS, refinement_scales  # noqa: E402
 
 reg = o3d.pipelines.registration
@@ -77,7 +77,7 @@ def main() -> None:
     args = parser.parse_args()
     truth = load_set(make_real_sets(args.work, args.real, args.seed)[0])
     voxel = load_config().registration.voxel_size
-    clouds = [read_fragment(truth.folder / f"cloud_bin_{k}.ply") for k in range(len(truth.poses))]
+    clouds = set_clouds(truth.folder, len(truth.poses))
     for cloud in clouds:
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=1.5 * voxel, max_nn=30))
     moves = {name: [] for name in VARIANTS}
@@ -85,24 +85,21 @@ def main() -> None:
     print("| pair | truth: share within 2.5 cm / RMSE | " +
           " | ".join(f"{name}: moved (cm, deg), share / RMSE" for name in VARIANTS) + " |")
     print("|---|---|" + "---|" * len(VARIANTS))
-    for s in range(len(clouds)):
-        for t in range(s + 1, len(clouds)):
-            start = truth.relative(s, t)
-            if reg.evaluate_registration(clouds[s], clouds[t], GT_CHECK_RADIUS, start).fitness < 0.1:
-                continue
-            share, rmse = fit(clouds[s], clouds[t], start)
-            cells, ends = [f"{share:.3f} / {100 * rmse:.2f} cm"], []
-            for name, icp in VARIANTS.items():
-                end = icp(clouds[s], clouds[t], start, voxel)
-                metres, degrees = pose_error(end, start, truth.centres[s])
-                end_share, end_rmse = fit(clouds[s], clouds[t], end)
-                moves[name].append(metres)
-                better[name] += end_share > share and end_rmse < rmse
-                ends.append(end)
-                cells.append(f"{100 * metres:.1f}, {degrees:.2f}; {end_share:.3f} / {100 * end_rmse:.2f} cm")
-            apart.append(max(pose_error(a, b, truth.centres[s])[0]
-                             for k, a in enumerate(ends) for b in ends[k + 1:]))
-            print(f"| {s}-{t} | " + " | ".join(cells) + " |", flush=True)
+    for s, t in overlapping_pairs(truth, clouds):
+        start = truth.relative(s, t)
+        share, rmse = fit(clouds[s], clouds[t], start)
+        cells, ends = [f"{share:.3f} / {100 * rmse:.2f} cm"], []
+        for name, icp in VARIANTS.items():
+            end = icp(clouds[s], clouds[t], start, voxel)
+            metres, degrees = pose_error(end, start, truth.centres[s])
+            end_share, end_rmse = fit(clouds[s], clouds[t], end)
+            moves[name].append(metres)
+            better[name] += end_share > share and end_rmse < rmse
+            ends.append(end)
+            cells.append(f"{100 * metres:.1f}, {degrees:.2f}; {end_share:.3f} / {100 * end_rmse:.2f} cm")
+        apart.append(max(pose_error(a, b, truth.centres[s])[0]
+                         for k, a in enumerate(ends) for b in ends[k + 1:]))
+        print(f"| {s}-{t} | " + " | ".join(cells) + " |", flush=True)
     print(f"\n{len(apart)} overlapping pairs of {truth.name}:")
     for name in VARIANTS:
         print(f"- {name}: moves the truth by {100 * statistics.median(moves[name]):.1f} cm "

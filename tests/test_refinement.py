@@ -13,7 +13,8 @@ from pipelines.reconstruction.information import adjoint
 from pipelines.reconstruction.motions import deviation
 from pipelines.reconstruction.pair_cache import PairCache
 from pipelines.reconstruction.pipeline import optimize_global_pose_graph
-from pipelines.reconstruction.refinement import discover_loop_closures, refine_pose_graph
+from pipelines.reconstruction.refinement import (REFINE_ITERATIONS, discover_loop_closures,
+                                                 refine_pose_graph, refinement_scales)
 from pipelines.reconstruction.registration import pair_verdict, verification_clouds
 
 reg = o3d.pipelines.registration
@@ -220,8 +221,8 @@ def test_a_fragment_folders_solve_does_not_depend_on_the_fragments_frames(tmp_pa
         moved.nodes.append(reg.PoseGraphNode(pose @ np.linalg.inv(move)))
     for s, t in ((1, 0), (2, 0), (2, 1)):
         start = np.linalg.inv(truth[t]) @ truth[s]
-        edge, _, _ = multiscale_icp(clouds[s], clouds[t], [voxel, voxel / 2, voxel / 4],
-                                    [50, 30, 14], start, "point_to_plane")
+        edge, _, _ = multiscale_icp(clouds[s], clouds[t], refinement_scales(voxel),
+                                    REFINE_ITERATIONS, start, "point_to_plane")
         hessian = pair_verdict(verification[s], verification[t], edge, voxel)[0]
         back = np.linalg.inv(adjoint(moves[t]))
         own.edges.append(reg.PoseGraphEdge(s, t, edge, hessian, uncertain=True))

@@ -278,16 +278,11 @@ def refine(run: _Run) -> dict[str, Any]:
     clouds = [run.clouds[i] for i in run.graph_nodes]
     discovered = (discover_loop_closures(clouds, optimized, run.config)
                   if run.config.refinement.discover_loop_closures else [])
-    with run.bar("refinement", len(optimized.edges) + len(discovered)) as bar:
-        refined, diverged = refine_pose_graph([run.fragment_paths[i] for i in run.graph_nodes],
-                                              clouds, optimized, run.config, run.cache,
-                                              discovered, lambda: bar.update(),
-                                              from_edges=isinstance(run.source, FragmentSet))
-    write_pose_graph(run.out / REFINED_POSE_GRAPH, refined)
-    optimization, optimized = _optimize_graph(run, refined, REFINED_POSE_GRAPH_OPTIMIZED)
+    refined, diverged, optimization, optimized = _refine_and_optimize(
+        run, optimized, clouds, discovered, "refinement",
+        from_edges=isinstance(run.source, FragmentSet))
     summary = {"edges_refined": len(refined.edges), "icp_kept_initial": diverged,
-               "loop_closures_discovered": [[run.graph_nodes[s], run.graph_nodes[t]]
-                                            for s, t in discovered]}
+               "loop_closures_discovered": _fragment_pairs(run, discovered)}
     if isinstance(run.source, FragmentSet):
         summary["edges_off_placement"] = _drop_edges_off_placement(run, refined, optimized,
                                                                    clouds)
@@ -299,6 +294,29 @@ def refine(run: _Run) -> dict[str, Any]:
     return {**summary, **optimization}
 
 
+def _refine_and_optimize(run: _Run, placed: o3d.pipelines.registration.PoseGraph,
+                         clouds: Sequence[o3d.geometry.PointCloud],
+                         added: Sequence[tuple[int, int]], description: str,
+                         from_edges: bool = False
+                         ) -> tuple[o3d.pipelines.registration.PoseGraph, int, dict[str, Any],
+                                    o3d.pipelines.registration.PoseGraph]:
+    """`refine_pose_graph` of `placed` and the `added` pairs under a progress bar, written
+    as the refined graph and optimised: the refined graph, how many edges kept their start,
+    the optimisation's counts and the optimised graph."""
+    with run.bar(description, len(placed.edges) + len(added)) as bar:
+        refined, diverged = refine_pose_graph([run.fragment_paths[i] for i in run.graph_nodes],
+                                              clouds, placed, run.config, run.cache, added,
+                                              lambda: bar.update(), from_edges=from_edges)
+    write_pose_graph(run.out / REFINED_POSE_GRAPH, refined)
+    optimization, optimized = _optimize_graph(run, refined, REFINED_POSE_GRAPH_OPTIMIZED)
+    return refined, diverged, optimization, optimized
+
+
+def _fragment_pairs(run: _Run, pairs: Sequence[tuple[int, int]]) -> list[list[int]]:
+    """Graph-node pairs as the fragment numbers the report uses."""
+    return [[run.graph_nodes[s], run.graph_nodes[t]] for s, t in pairs]
+
+
 def _refine_from_placement(run: _Run, placed: o3d.pipelines.registration.PoseGraph,
                            clouds: Sequence[o3d.geometry.PointCloud]
                            ) -> tuple[dict[str, Any], dict[str, Any]]:
@@ -308,15 +326,10 @@ def _refine_from_placement(run: _Run, placed: o3d.pipelines.registration.PoseGra
     Returns the optimisation's counts and the pass's own (edges refined, pairs added, ICP
     kept its start)."""
     added = discover_loop_closures(clouds, placed, run.config)
-    with run.bar("refinement from the placement", len(placed.edges) + len(added)) as bar:
-        refined, diverged = refine_pose_graph([run.fragment_paths[i] for i in run.graph_nodes],
-                                              clouds, placed, run.config, run.cache, added,
-                                              lambda: bar.update())
-    write_pose_graph(run.out / REFINED_POSE_GRAPH, refined)
-    optimization, _ = _optimize_graph(run, refined, REFINED_POSE_GRAPH_OPTIMIZED)
+    refined, diverged, optimization, _ = _refine_and_optimize(
+        run, placed, clouds, added, "refinement from the placement")
     return optimization, {"edges_refined": len(refined.edges),
-                          "pairs_added": [[run.graph_nodes[s], run.graph_nodes[t]]
-                                          for s, t in added],
+                          "pairs_added": _fragment_pairs(run, added),
                           "icp_kept_initial": diverged}
 
 

@@ -102,4 +102,3 @@ def refine_pose_graph(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Point
                                                record["information"], uncertain=uncertain))
         on_edge()
     return refined, diverged
-
