@@ -4,10 +4,10 @@ it, and correct or merely noisy edge sets keep everything."""
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipelines.reconstruction.consistency import (CYCLE_TOLERANCE, _deviations, confirmed_guesses,
+from pipelines.reconstruction.consistency import (CYCLE_TOLERANCE, confirmed_guesses,
                                                   contradicted_edges, edges_off_placement,
                                                   unconfirmed_fragments)
-from pipelines.reconstruction.motions import deviation
+from pipelines.reconstruction.motions import deviation, deviations
 
 
 def _poses(n_fragments: int, seed: int = 0) -> list[np.ndarray]:
@@ -114,12 +114,12 @@ def test_refined_edges_off_the_placement_are_dropped_only_where_loops_remain():
 
 
 def test_batched_deviations_equal_the_one_at_a_time_ones():
-    """The consensus scores hypotheses with `_deviations` (all edges at once); it must equal
+    """The consensus scores hypotheses with `deviations` (all edges at once); it must equal
     `deviation` on random motions within 1e-9 m."""
     rng = np.random.default_rng(3)
     first, second = _poses(40, 1), _poses(40, 2)
     centres = rng.normal(0, 3, (40, 3))
-    batched = _deviations(np.array(first), np.array(second), centres)
+    batched = deviations(np.array(first), np.array(second), centres)
     assert np.allclose(batched, [deviation(a, b, c) for a, b, c in zip(first, second, centres)],
                        rtol=0, atol=1e-9)
 

@@ -192,7 +192,7 @@ def test_the_weak_edge_rule_calls_a_sliding_answer_a_guess():
     guess, not an edge); the corner's passes; an ambiguous answer is a guess too, and 0
     turns the sliding rule off."""
     from pipelines.reconstruction.config import load_config
-    from pipelines.reconstruction.registration import (GUESSES, pair_verdict, verification_clouds,
+    from pipelines.reconstruction.registration import (pair_verdict, verification_clouds,
                                                        weak_edge_verdict)
     plane = np.c_[np.random.default_rng(0).uniform(0, 2, (4000, 2)), np.zeros(4000)]
     corner = np.concatenate([plane, plane[:, [0, 2, 1]], plane[:, [2, 0, 1]]])
@@ -206,9 +206,10 @@ def test_the_weak_edge_rule_calls_a_sliding_answer_a_guess():
         source, target = verification_clouds([moved, cloud], 0.05)
         _, overlap, verdict = pair_verdict(source, target, shift, 0.05)    # aligns them exactly
         verdicts[name] = {"transformation": shift, "overlap": overlap, **verdict}
-    kept, reason = weak_edge_verdict(verdicts["plane"], config)
-    assert not kept and reason.startswith("sliding") and reason.startswith(GUESSES)
+    kept, reason, guess = weak_edge_verdict(verdicts["plane"], config)
+    assert not kept and guess and reason.startswith("sliding")
     assert weak_edge_verdict(verdicts["plane"], config.replace(min_weakest_direction=0.0))[0]
-    assert weak_edge_verdict(verdicts["corner"], config) == (True, "overlap 1.000")
-    kept, reason = weak_edge_verdict({**verdicts["corner"], "ambiguity": 0.9}, config)
-    assert not kept and reason.startswith("ambiguous")
+    assert weak_edge_verdict(verdicts["corner"], config) == (True, "overlap 1.000", False)
+    kept, reason, guess = weak_edge_verdict({**verdicts["corner"], "ambiguity": 0.9}, config)
+    assert not kept and guess and reason.startswith("ambiguous")
+    assert not weak_edge_verdict({**verdicts["corner"], "overlap": 0.01}, config).guess

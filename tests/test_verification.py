@@ -145,15 +145,22 @@ def test_icp_refines_candidates_near_the_truth_onto_it():
     assert float(torch.linalg.norm(unrefined[:3, 3] - truth[:3, 3])) > 0.05
 
 
-def test_motion_distance_is_the_consensus_deviation():
-    """The verification measures how far apart two alignments are as the multiway consensus
-    measures edges: checked on random motions (float32 rotations, so the two arccos of
-    cosines summed in another order differ by ~1e-7)."""
+def test_motion_distance_equals_the_one_at_a_time_formula_and_is_exact_near_zero():
+    """On random motions the batched distance equals the straightforward one (the centre's
+    displacement plus `rotation_error_degrees` in radians) within 1e-12; a float32-rounded
+    rotation is 0 from itself (an arccos of the cosine alone gives up to 4e-4 there)."""
     motions = _transforms(12, 13, 90.0, 1.0).double()
     centre = torch.tensor([1.5, -0.4, 2.0], dtype=torch.float64)
-    expected = [deviation(m.numpy(), motions[0].numpy(), centre.numpy()) for m in motions]
+    expected = [float(np.linalg.norm((m[:3, :3] - motions[0, :3, :3]).numpy() @ centre.numpy()
+                                     + (m[:3, 3] - motions[0, :3, 3]).numpy()))
+                + np.radians(rotation_error_degrees(m.numpy(), motions[0].numpy()))
+                for m in motions]
     np.testing.assert_allclose(motion_distance(motions, motions[0], centre).numpy(), expected,
-                               rtol=0, atol=1e-6)
+                               rtol=0, atol=1e-12)
+    rounded = _transforms(20, 14, 90.0, 1.0).float().double()
+    assert float(motion_distance(rounded, rounded, centre).max()) < 1e-6
+    assert [deviation(m.numpy(), m.numpy(), centre.numpy()) for m in rounded] == \
+        motion_distance(rounded, rounded, centre).tolist()
 
 
 def _corridor(seed: int, count: int = 3000) -> torch.Tensor:

@@ -128,14 +128,18 @@ def verified_choice(shares: np.ndarray, allowed: np.ndarray) -> int:
 def motion_distance(a: torch.Tensor, b: torch.Tensor, centre: torch.Tensor) -> torch.Tensor:
     """How far motions `a` (..., 4, 4) and `b` ((..., 4, 4) or (4, 4)) move the point `centre`
     ((..., 3) or (3,)) apart, plus their rotation angle (radians) times one unit, in float64: a
-    distance that does not depend on where the source frame's origin lies. The multiway
-    consensus measures its edges with it too (`pipelines.reconstruction.consistency`)."""
+    distance that does not depend on where the source frame's origin lies. The angle is the
+    atan2 of the relative rotation's sine and cosine, exact near 0 where an arccos of the
+    cosine alone is not. The multiway pipeline measures its edges with it too
+    (`pipelines.reconstruction.motions.deviation`)."""
     a, b, centre = a.double(), b.double(), centre.double()
     moved = ((a[..., :3, :3] - b[..., :3, :3]) @ centre.unsqueeze(-1)).squeeze(-1) \
         + a[..., :3, 3] - b[..., :3, 3]
     relative = b[..., :3, :3].transpose(-1, -2) @ a[..., :3, :3]
-    cosine = ((relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
-    return torch.linalg.norm(moved, dim=-1) + torch.arccos(cosine)
+    skew = relative - relative.transpose(-1, -2)
+    sine = torch.stack([skew[..., 2, 1], skew[..., 0, 2], skew[..., 1, 0]], -1).norm(dim=-1) / 2
+    cosine = (relative.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0
+    return torch.linalg.norm(moved, dim=-1) + torch.atan2(sine, cosine)
 
 
 def ambiguity(candidates: torch.Tensor, shares: np.ndarray, allowed: np.ndarray, chosen: int,

@@ -41,11 +41,8 @@ from __future__ import annotations
 from typing import Any, Sequence
 
 import numpy as np
-import torch
 
-from o3d_geotr.registration.verification import motion_distance
-
-from .motions import deviation
+from .motions import deviation, deviations
 
 # How far two motions of one edge may move the source's points (metres, at its centroid plus
 # the rotation angle at 1 m) per sqrt(edge on the path): a back-end's answer before ICP may
@@ -144,14 +141,6 @@ def _triangle_support(motions: dict[tuple[int, int], np.ndarray], centres: Seque
     return support
 
 
-def _deviations(motions: np.ndarray, implied: np.ndarray, centres: np.ndarray) -> np.ndarray:
-    """`deviation` of many motion pairs at once ((m, 4, 4), (m, 4, 4), (m, 3)): the
-    verification's `motion_distance`, so that GeoTransformer's ambiguity and the consensus
-    call two alignments distinct by the same measure."""
-    return motion_distance(*(torch.from_numpy(np.asarray(x, dtype=np.float64))
-                             for x in (motions, implied, centres))).numpy()
-
-
 class _Hypotheses:
     """Scores placements of one candidate edge set."""
 
@@ -170,7 +159,7 @@ class _Hypotheses:
         """Per edge: its deviation from the motion that node poses `poses` imply."""
         stacked = np.array(poses)
         implied = np.linalg.inv(stacked)[self.ends[1]] @ stacked[self.ends[0]]
-        return dict(zip(self.pairs, _deviations(self.stacked, implied, self.sources).tolist()))
+        return dict(zip(self.pairs, deviations(self.stacked, implied, self.sources).tolist()))
 
     def evaluate(self, order: Sequence[tuple[int, int]]) -> tuple[tuple[int, float], _Forest,
                                                                   set[tuple[int, int]]]:

@@ -3,9 +3,10 @@ synthetic pose graphs share), and how far apart two of them move a fragment."""
 from __future__ import annotations
 
 import numpy as np
+import torch
 from scipy.spatial.transform import Rotation
 
-from ..evaluation.motion_errors import rotation_error_degrees
+from o3d_geotr.registration.verification import motion_distance
 
 
 def twist_motion(twists: np.ndarray) -> np.ndarray:
@@ -19,8 +20,16 @@ def twist_motion(twists: np.ndarray) -> np.ndarray:
     return motions.reshape(twists.shape[:-1] + (4, 4))
 
 
+def deviations(a: np.ndarray, b: np.ndarray, centres: np.ndarray) -> np.ndarray:
+    """How far motions `a` and `b` ((m, 4, 4) each) move the points `centres` ((m, 3)) apart,
+    plus their rotation angles (radians) times 1 m: metres, independent of where the
+    fragments' frame origins lie. The verification's `motion_distance`, so that
+    GeoTransformer's ambiguity and the multiway consensus call two alignments distinct by
+    the same measure."""
+    return motion_distance(*(torch.from_numpy(np.asarray(x, dtype=np.float64))
+                             for x in (a, b, centres))).numpy()
+
+
 def deviation(a: np.ndarray, b: np.ndarray, centre: np.ndarray) -> float:
-    """How far motions `a` and `b` move the point `centre` apart, plus their rotation angle
-    (radians) times 1 m: metres, independent of where the fragment's frame origin lies."""
-    return (float(np.linalg.norm((a[:3, :3] - b[:3, :3]) @ centre + a[:3, 3] - b[:3, 3]))
-            + float(np.radians(rotation_error_degrees(a, b))))
+    """`deviations` of one pair of motions at one point."""
+    return float(deviations(a, b, centre))

@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Any, Callable, Sequence
+from typing import Any, Callable, NamedTuple, Sequence
 
 import numpy as np
 import open3d as o3d
@@ -86,28 +86,36 @@ def register_odometry_pair(paths: Sequence[Path], clouds: Sequence[o3d.geometry.
             "reason": "odometry"}
 
 
-#: Reasons of `weak_edge_verdict` that make an answer a guess: right or wrong, it cannot say.
-GUESSES = ("ambiguous", "sliding")
+class WeakEdgeVerdict(NamedTuple):
+    """The weak-edge rule's verdict on one answer: kept as an edge or not, why, and whether
+    the answer is a guess (ambiguous or sliding: right or wrong, the rule cannot say; the
+    consensus may still confirm it, `consistency.confirmed_guesses`)."""
+    kept: bool
+    reason: str
+    guess: bool = False
 
 
-def weak_edge_verdict(record: dict[str, Any], config: ReconstructionConfig) -> tuple[bool, str]:
+def weak_edge_verdict(record: dict[str, Any], config: ReconstructionConfig) -> WeakEdgeVerdict:
     """Whether a back-end answer (its transformation, `overlap`, `weakest_direction` and
     `ambiguity` where it reports one) is kept as an edge, and why (the module's weak-edge
     rule)."""
     rules = config.registration
     doubt = record.get("ambiguity")
     if np.allclose(record["transformation"], np.identity(4)):
-        return False, "back-end returned the identity (no registration found)"
+        return WeakEdgeVerdict(False, "back-end returned the identity (no registration found)")
     if record["overlap"] < rules.min_overlap_ratio:
-        return False, f"overlap {record['overlap']:.3f} < min_overlap_ratio {rules.min_overlap_ratio}"
+        return WeakEdgeVerdict(False, f"overlap {record['overlap']:.3f} < min_overlap_ratio "
+                                      f"{rules.min_overlap_ratio}")
     if doubt is not None and doubt > rules.max_ambiguity:
-        return False, (f"ambiguous: another alignment puts {doubt:.2f} as much of the source "
-                       f"onto the target (ambiguity > max_ambiguity {rules.max_ambiguity})")
+        return WeakEdgeVerdict(False, f"ambiguous: another alignment puts {doubt:.2f} as much of "
+                                      f"the source onto the target (ambiguity > max_ambiguity "
+                                      f"{rules.max_ambiguity})", guess=True)
     if record["weakest_direction"] < rules.min_weakest_direction:
-        return False, (f"sliding: the overlap pins one motion direction at "
-                       f"{record['weakest_direction']:.6f} (< min_weakest_direction "
-                       f"{rules.min_weakest_direction}), as a plane alone does")
-    return True, f"overlap {record['overlap']:.3f}"
+        return WeakEdgeVerdict(False, f"sliding: the overlap pins one motion direction at "
+                                      f"{record['weakest_direction']:.6f} (< min_weakest_direction "
+                                      f"{rules.min_weakest_direction}), as a plane alone does",
+                               guess=True)
+    return WeakEdgeVerdict(True, f"overlap {record['overlap']:.3f}")
 
 
 def register_loop_closure_pair(paths: Sequence[Path],
@@ -133,10 +141,9 @@ def register_loop_closure_pair(paths: Sequence[Path],
     record = {"transformation": record["transformation"], "fitness": record["fitness"],
               "information": information, "overlap": overlap, "seconds": record.get("seconds"),
               **verdict, **confidence}
-    kept, reason = weak_edge_verdict(record, config)
+    rule = weak_edge_verdict(record, config)
     kind = "loop_closure" if t > s + 1 else "consecutive"
-    return {**record, "source": s, "target": t, "kind": kind, "kept": kept, "reason": reason,
-            "guess": reason.startswith(GUESSES)}
+    return {**record, "source": s, "target": t, "kind": kind, **rule._asdict()}
 
 
 def not_placed_reasons(n_nodes: int, nodes: Sequence[int], edges: Sequence[dict[str, Any]]
