@@ -1,6 +1,8 @@
 """Consensus of pairwise edges (fragment folders): edges the placement most edges agree on
 contradicts are rejected, an edge that only an unconfirmed rival contradicts is rejected with
 it, and correct or merely noisy edge sets keep everything."""
+import warnings
+
 import numpy as np
 from scipy.spatial.transform import Rotation
 
@@ -122,6 +124,10 @@ def test_batched_deviations_equal_the_one_at_a_time_ones():
     batched = deviations(np.array(first), np.array(second), centres)
     assert np.allclose(batched, [deviation(a, b, c) for a, b, c in zip(first, second, centres)],
                        rtol=0, atol=1e-9)
+    centres.flags.writeable = False             # as Open3D's and the pair cache's arrays
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert np.array_equal(deviations(np.array(first), np.array(second), centres), batched)
 
 
 def test_fragments_on_edges_no_loop_confirms_are_named():

@@ -25,8 +25,9 @@ def deviations(a: np.ndarray, b: np.ndarray, centres: np.ndarray) -> np.ndarray:
     plus their rotation angles (radians) times 1 m: metres, independent of where the
     fragments' frame origins lie. The verification's `motion_distance`, so that
     GeoTransformer's ambiguity and the multiway consensus call two alignments distinct by
-    the same measure."""
-    return motion_distance(*(torch.from_numpy(np.asarray(x, dtype=np.float64))
+    the same measure. The arrays are copied: torch warns on a read-only buffer (Open3D's and
+    the pair cache's arrays are)."""
+    return motion_distance(*(torch.from_numpy(np.array(x, dtype=np.float64))
                              for x in (a, b, centres))).numpy()
 
 
