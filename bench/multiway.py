@@ -236,6 +236,9 @@ def main() -> None:
     parser.add_argument("--real", type=Path,
                         default=ROOT.parent / "shared" / "data" / "real_validation",
                         help="with --unordered: real_validation pairs (left out if absent)")
+    parser.add_argument("--real-draws", type=int, default=1,
+                        help="with --unordered: draws of random frames for the real sets that "
+                             "are moved")
     args = parser.parse_args()
     config = {"n_frames_per_fragment": 100, **json.loads(args.config),
               "geotransformer_weights": args.weights}

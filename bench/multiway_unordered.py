@@ -14,7 +14,13 @@ random order (so file order says nothing about overlap):
   pairs' gt.txt over a maximum-overlap spanning tree and checked on the other pairs; and
   "real redkitchen, moved": the same fragments each moved by a seeded random rotation and
   translation, as the synthetic ones (3DMatch's own frames differ by at most 22 degrees
-  here; scans from several visits or a survey do not).
+  here; scans from several visits or a survey do not);
+- "real redkitchen halves": each of the six cut in two across its widest direction, the
+  twelve pieces (about 1.5 m across; a piece of one fragment meets the other piece only
+  along the cut, and the pieces of the other fragments) each moved into a random frame:
+  smaller real fragments with lower overlaps, where the back-ends differ; and "halves,
+  shared band": the same cut with each piece keeping 60 % of its fragment, so the two
+  pieces of a fragment share a fifth of its points.
 
 Per set, each back-end and the truth (an oracle, not a back-end: the pipeline's global
 registration answers every pair with its true relative pose, patched in this process only)
@@ -90,6 +96,7 @@ REGISTRATION_STAGES = ("registration", "optimization", "refinement")   # what th
 # ATEs that differ by less are equal: the sets' poses are compared to 6 decimals and their
 # truth's ICP spread is a millimetre or more
 ATE_RESOLUTION = 1e-4
+HALVES_SHARED = 0.6            # each piece of "halves, shared band" keeps 60 % of its fragment
 
 
 @dataclass(frozen=True)
@@ -325,10 +332,13 @@ def overlapping_pairs(truth: TruthSet, clouds: Sequence[o3d.geometry.PointCloud]
             >= TRUTH_OVERLAP]
 
 
-def make_real_sets(work: Path, real: Path, seed: int) -> list[Path]:
-    """The six real fragments as two sets, in their own frames and each moved into a random
-    frame (built once under work/sets); prints how their true poses were chained and how far
-    the chain disagrees with the pairs outside the tree."""
+def make_real_sets(work: Path, real: Path, seed: int, draws: int = 1) -> list[Path]:
+    """The real sets (built once under work/sets): the six real fragments in their own frames
+    and each moved into a random frame, and the twelve halves of them (`fragment_halves`:
+    cut in two, and with a shared band), each moved into a random frame; prints how their
+    true poses were chained and how far the chain disagrees with the pairs outside the tree.
+    `draws` > 1: the sets in random frames again, each further draw moved anew (a back-end
+    that is not rotation invariant answers each draw differently)."""
     points, motions, overlaps = read_real_fragments(real)
     checks = check_real_motions(points, motions)
     poses, tree = chain_real_poses(motions, overlaps)
@@ -342,20 +352,60 @@ def make_real_sets(work: Path, real: Path, seed: int) -> list[Path]:
           f"(world: fragment {REAL_FRAGMENTS[0]}); the {len(disagreement)} other pairs' gt.txt "
           f"agree within {max(d['metres'] for d in disagreement.values()):.1e} m and "
           f"{max(d['degrees'] for d in disagreement.values()):.1e} degrees", flush=True)
-    clouds = [o3d.geometry.PointCloud(o3d.utility.Vector3dVector(points[i])) for i in REAL_FRAGMENTS]
     about = {"pairs_by_band": band_counts(REAL_FRAGMENTS, overlaps),
              "chain": [f"{i}-{j}" for i, j in tree], "gt_checks": checks,
              "chain_disagreement": disagreement}
+    halves = [(f"{REAL_SCENE}/cloud_bin_{i}{side}", poses[i], piece)
+              for i in REAL_FRAGMENTS for side, piece in zip("ab", fragment_halves(points[i]))]
+    halves_shared = [(f"{REAL_SCENE}/cloud_bin_{i}{side}", poses[i], piece)
+                     for i in REAL_FRAGMENTS
+                     for side, piece in zip("ab", fragment_halves(points[i], HALVES_SHARED))]
+    whole = [(f"{REAL_SCENE}/cloud_bin_{i}", poses[i], points[i]) for i in REAL_FRAGMENTS]
+    sets = [("real redkitchen", "real_redkitchen", whole, False)]
+    for draw in range(1, draws + 1):
+        name_end, folder_end = ("", "") if draw == 1 else (f" (draw {draw})", f"_draw{draw}")
+        sets += [(f"real redkitchen, moved{name_end}", f"real_redkitchen_moved{folder_end}", whole,
+                  True),
+                 (f"real redkitchen halves{name_end}", f"real_redkitchen_halves{folder_end}",
+                  halves, True),
+                 (f"real redkitchen halves, shared band{name_end}",
+                  f"real_redkitchen_halves_shared{folder_end}", halves_shared, True)]
     folders = []
-    for name, folder_name, move in (("real redkitchen", "real_redkitchen", False),
-                                    ("real redkitchen, moved", "real_redkitchen_moved", True)):
+    for name, folder_name, pieces, move in sets:
         folder = work / "sets" / folder_name
         if not (folder / TRUTH_FILE).is_file():
-            write_set(folder, name, clouds, [poses[i] for i in REAL_FRAGMENTS],
-                      [f"{REAL_SCENE}/cloud_bin_{i}" for i in REAL_FRAGMENTS], about,
+            origins, piece_poses, piece_points = zip(*pieces)
+            write_set(folder, name,
+                      [o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p)) for p in piece_points],
+                      piece_poses, origins,
+                      about if pieces is whole else {**about, "pairs_by_band": truth_bands(
+                          piece_points, piece_poses)},
                       set_rng(seed, folder.name), move=move)
         folders.append(folder)
     return folders
+
+
+def fragment_halves(points: np.ndarray, share: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """A fragment's points cut across its widest direction (the first principal axis) into
+    two pieces, each holding the `share` of the points nearest its end: 0.5 cuts it in two,
+    above 0.5 the pieces share a band of the points (2 x share - 1 of them)."""
+    centred = points - points.mean(axis=0)
+    along = centred @ np.linalg.svd(centred, full_matrices=False)[2][0]
+    return (points[along <= np.quantile(along, share)],
+            points[along >= np.quantile(along, 1.0 - share)])
+
+
+def truth_bands(points: Sequence[np.ndarray], poses: Sequence[np.ndarray]) -> list[int]:
+    """Pairs of pieces per overlap band (`band_counts`), the overlap of a pair being the
+    larger share of either piece's points that its truth puts within GT_CHECK_RADIUS of the
+    other (the pieces are cut from fragments, so the benchmark's overlap log does not have
+    them)."""
+    overlaps = {}
+    for a, b in ((a, b) for a in range(len(points)) for b in range(a + 1, len(points))):
+        motion = np.linalg.inv(poses[b]) @ poses[a]           # a -> b
+        overlaps[(a, b)] = max(aligned_share(points[a], points[b], motion)[0],
+                               aligned_share(points[b], points[a], np.linalg.inv(motion))[0])
+    return band_counts(list(range(len(points))), overlaps)
 
 
 class TruthRegistration:
@@ -588,7 +638,7 @@ def benchmark_unordered(args: argparse.Namespace, config: dict) -> None:
     work = args.work / "unordered"
     folders = make_synthetic_sets(work, args.sequences, args.frames or 500, args.seed)
     if args.real.is_dir():
-        folders = make_real_sets(work, args.real, args.seed) + folders
+        folders = make_real_sets(work, args.real, args.seed, args.real_draws) + folders
     else:
         print(f"real set left out: {args.real} is not a folder", flush=True)
     results: dict[str, dict] = {}

@@ -160,9 +160,14 @@ def test_multiway_unordered_places_the_real_set_with_the_truth(tmp_path):
                     "--backends", "fpfh-ransac", "--config", json.dumps({"voxel_size": 0.1}),
                     "--work", tmp_path, "--markdown", "--output", tmp_path / "results.json")
     rows = table_rows(out, "| set | fragments | pairs >30 / 10-30 / <10 % | back-end |")
-    assert [row[:4] for row in rows] == [
+    assert [row[:4] for row in rows[:4]] == [
         [name, "6", "11 / 3 / 1", backend] for name in ("real redkitchen", "real redkitchen, moved")
         for backend in ("truth (oracle)", "fpfh-ransac")]
+    assert [(row[0], row[1], row[3]) for row in rows[4:]] == [
+        (name, "12", backend)
+        for name in ("real redkitchen halves", "real redkitchen halves, shared band")
+        for backend in ("truth (oracle)", "fpfh-ransac")]
+    assert all(sum(map(int, row[2].split(" / "))) == 66 for row in rows[4:])   # every pair
     for row in rows:
         within, wrong, right, seconds = (row[4].split(" of "), row[6].split(" / "),
                                          row[7].split(" of "), row[9].split(" / "))
@@ -174,6 +179,11 @@ def test_multiway_unordered_places_the_real_set_with_the_truth(tmp_path):
         assert truth["within_tolerance"] == truth["placed"] == 6      # the truth places them all
         assert truth["not_placed"] == truth["wrong_edges_kept"] == 0
         assert truth["right_answers"] == truth["pairs"] == 15           # the oracle answers every pair
+    for name in ("real redkitchen halves", "real redkitchen halves, shared band"):
+        truth = result["sets"][name]["rows"]["truth (oracle)"]
+        assert truth["right_answers"] == truth["pairs"] == 66          # every pair of pieces
+        assert [f.split("/")[-1][:-1] for f in result["sets"][name]["about"]["fragments"]].count(
+            "cloud_bin_10") == 2                                         # both halves of each
     entry = result["sets"]["real redkitchen"]
     assert {"ate_rmse", "wrong_edges_kept", "contradicted_wrong_edges_kept", "edges", "not_placed", "fragments_not_placed",
             "seconds", "registration_seconds"} <= set(entry["rows"]["fpfh-ransac"])

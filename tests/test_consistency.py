@@ -8,7 +8,7 @@ from scipy.spatial.transform import Rotation
 
 from pipelines.reconstruction.consistency import (CYCLE_TOLERANCE, confirmed_guesses,
                                                   contradicted_edges, edges_off_placement,
-                                                  unconfirmed_fragments)
+                                                  loop_placed_fragments, unconfirmed_fragments)
 from pipelines.reconstruction.motions import deviation, deviations
 
 
@@ -48,7 +48,7 @@ def test_wrong_edges_among_correct_ones_are_rejected():
     rejected = contradicted_edges(edges, _centres(6))
     assert sorted(rejected) == [0, 7]
     assert all(reason.startswith("contradicted: off the placement that 13 other edges agree on")
-               for reason in rejected.values())
+               and not undecided for reason, undecided in rejected.values())
 
 
 def test_correct_and_noisy_sets_keep_everything():
@@ -65,8 +65,10 @@ def test_an_unconfirmed_edge_that_a_rival_contradicts_goes_with_it():
     edges[0] = _shifted(edges[0], 1.5)
     rejected = contradicted_edges(edges, _centres(4))
     assert sorted(rejected) == [0, 1, 2]
-    assert sum(reason.startswith("contradicted") for reason in rejected.values()) == 1
-    assert sum(reason.startswith("ambiguous") for reason in rejected.values()) == 2
+    assert sum(reason.startswith("contradicted") and not undecided
+               for reason, undecided in rejected.values()) == 1
+    assert sum(reason.startswith("ambiguous") and undecided
+               for reason, undecided in rejected.values()) == 2
 
 
 def test_rejected_edges_are_not_counted_and_results_are_deterministic():
@@ -147,11 +149,55 @@ def test_guesses_that_agree_with_the_placement_are_confirmed():
     edge flagged as a guess is not counted again."""
     every = {(e["source"], e["target"]): e for e in _edges(6)}
     chain = [every[p] for p in ((0, 1), (1, 2), (2, 3), (4, 5))]
-    guesses = [{**every[(0, 2)], "kept": False, "guess": True},
-               {**_shifted(every[(1, 3)], 1.0), "kept": False, "guess": True},
-               {**every[(2, 4)], "kept": False, "guess": True}]
-    edges = chain + guesses + [{**every[(0, 3)], "guess": True}]
+    guesses = [{**every[(0, 2)], "kept": False, "guess": "ambiguous"},
+               {**_shifted(every[(1, 3)], 1.0), "kept": False, "guess": "ambiguous"},
+               {**every[(2, 4)], "kept": False, "guess": "sliding"}]
+    edges = chain + guesses + [{**every[(0, 3)], "guess": "ambiguous"}]
     confirmed = confirmed_guesses(edges, _centres(6))
     assert list(confirmed) == [4]
     assert confirmed[4].startswith("a guess, but it agrees with the placement that 5 kept edges")
-    assert confirmed_guesses([{**e, "guess": False} for e in edges], _centres(6)) == {}
+    assert confirmed_guesses([{**e, "guess": ""} for e in edges], _centres(6)) == {}
+
+
+def _open(edge: dict, **flags) -> dict:
+    return {**edge, "kept": False, **flags}
+
+
+def test_a_loop_of_an_undecided_answer_and_a_guess_places_a_fragment():
+    """Kept triangle 0-1-2. Fragment 3: an undecided answer 0-3 and a guess 1-3 agree, so 3
+    joins through the loop they close (a sliding guess 2-3 does not vote). Fragment 4:
+    two guesses 0-4 and 1-4 wrong alike (the same metre's shift) agree with each other, but
+    guesses alone do not place it. Fragment 5 then joins on 3-5 (undecided) and 2-5 (a
+    guess), through fragment 3 that joined first; its kept edge 5-6 to fragment 6 outside
+    is opened."""
+    every = {(e["source"], e["target"]): e for e in _edges(7)}
+    triangle = [every[p] for p in ((0, 1), (0, 2), (1, 2))]
+    edges = triangle + [
+        _open(every[(0, 3)], undecided=True), _open(every[(1, 3)], guess="ambiguous"),
+        _open(_shifted(every[(2, 3)], 2.0), guess="sliding"),
+        _open(_shifted(every[(0, 4)], 1.0), guess="ambiguous"),
+        _open(_shifted(every[(1, 4)], 1.0), guess="ambiguous"),
+        _open(every[(3, 5)], undecided=True), _open(every[(2, 5)], guess="ambiguous"),
+        every[(5, 6)]]
+    placed = loop_placed_fragments(edges, _centres(7))
+    assert sorted(placed.kept) == [3, 4, 8, 9]
+    assert placed.kept[3].startswith("open, but 2 answers through fragments 0, 1 place fragment 3")
+    assert list(placed.opened) == [10] and placed.opened[10].startswith("opened: fragment 5")
+
+
+def test_two_loops_that_place_a_fragment_apart_place_it_nowhere():
+    """Fragment 3 has two loops: the undecided 0-3 with the guess 1-3 at its true place, and
+    the undecided 2-3 with the guess 3-4 a metre away from it: both stand, so 3 stays out;
+    with only the first loop it joins."""
+    poses = _poses(5)
+    every = {(e["source"], e["target"]): e for e in _edges(5)}
+    elsewhere = poses[3].copy()
+    elsewhere[:3, 3] += [1.0, 0.0, 0.0]
+    triangle = [every[p] for p in ((0, 1), (0, 2), (1, 2), (0, 4), (1, 4))]
+    right = [_open(every[(0, 3)], undecided=True), _open(every[(1, 3)], guess="ambiguous")]
+    wrong = [_open({**every[(2, 3)], "transformation": np.linalg.inv(elsewhere) @ poses[2]},
+                   undecided=True),
+             _open({**every[(3, 4)], "transformation": np.linalg.inv(poses[4]) @ elsewhere},
+                   guess="ambiguous")]
+    assert loop_placed_fragments(triangle + right + wrong, _centres(5)) == ({}, {})
+    assert sorted(loop_placed_fragments(triangle + right, _centres(5)).kept) == [5, 6]

@@ -207,9 +207,9 @@ def test_the_weak_edge_rule_calls_a_sliding_answer_a_guess():
         _, overlap, verdict = pair_verdict(source, target, shift, 0.05)    # aligns them exactly
         verdicts[name] = {"transformation": shift, "overlap": overlap, **verdict}
     kept, reason, guess = weak_edge_verdict(verdicts["plane"], config)
-    assert not kept and guess and reason.startswith("sliding")
+    assert not kept and guess == "sliding" and reason.startswith("sliding")
     assert weak_edge_verdict(verdicts["plane"], config.replace(min_weakest_direction=0.0))[0]
-    assert weak_edge_verdict(verdicts["corner"], config) == (True, "overlap 1.000", False)
+    assert weak_edge_verdict(verdicts["corner"], config) == (True, "overlap 1.000", "")
     kept, reason, guess = weak_edge_verdict({**verdicts["corner"], "ambiguity": 0.9}, config)
-    assert not kept and guess and reason.startswith("ambiguous")
+    assert not kept and guess == "ambiguous" and reason.startswith("ambiguous")
     assert not weak_edge_verdict({**verdicts["corner"], "overlap": 0.01}, config).guess

@@ -27,18 +27,23 @@ Huber & Hebert 2003):
    bridge has no more support than its rival: one bad loop cannot say which of its edges is
    wrong, so the bridge is rejected too and the fragments beyond it are not placed through it.
 6. A guess (an answer the back-end itself calls ambiguous, or one that can slide along a
-   plane: `guess` set by the weak-edge rule) takes no part in
-   steps 1-5: on its own it cannot say which of two alignments is right. Once the kept edges
-   have settled, a guess that agrees with their placement is right after all (the placement
-   picked its alignment) and is kept, adding a loop (`confirmed_guesses`); one that disagrees
-   stays out and contests nothing.
+   plane: `guess` set by the weak-edge rule) takes no part in steps 1-5: on its own it
+   cannot say which of two alignments is right. A fragment outside the placement joins
+   where an answer the bridge rule left undecided and another open answer (undecided, or an
+   ambiguous guess) agree on where it lies: together they close the loop that neither had
+   (`loop_placed_fragments`). Guesses alone never place a fragment: on real scans
+   GeoTransformer's ambiguous answers are wrong alike.
+7. Once the kept edges have settled, a guess that agrees with their placement is right after
+   all (the placement picked its alignment) and is kept, adding a loop
+   (`confirmed_guesses`); one that disagrees stays out and contests nothing.
 
 The line-process optimisation that follows then works on edges that agree with each other;
 on RGB-D sequences the odometry chain plays this part and this module is not used.
 """
 from __future__ import annotations
 
-from typing import Any, Sequence
+from itertools import combinations
+from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
@@ -52,6 +57,14 @@ HYPOTHESES = 200            # seeded random spanning forests, beside the ordered
 MAX_PATH_GROWTH = 2.0      # the path tolerance stops growing at 4 edges
 REFITS = 5                  # refits of the winning hypothesis on its agreeing edges
 SEED = 0
+
+
+class Rejection(NamedTuple):
+    """Why the consensus rejects an edge, and whether nothing decided against it: the bridge
+    rule rejects an edge that a rival contradicts where no loop confirms either, so a loop
+    found later may still confirm it (`loop_placed_fragments`)."""
+    reason: str
+    undecided: bool = False
 
 
 class _Forest:
@@ -220,7 +233,7 @@ def _kept_hypotheses(edges: Sequence[dict[str, Any]], kept: dict[tuple[int, int]
 
 
 def contradicted_edges(edges: Sequence[dict[str, Any]], centres: Sequence[np.ndarray],
-                       tolerance: float = CYCLE_TOLERANCE) -> dict[int, str]:
+                       tolerance: float = CYCLE_TOLERANCE) -> dict[int, Rejection]:
     """Indices into `edges` (the kept ones count; source -> target transformations between
     fragments whose centroids, in their own frames, are `centres`) that the consensus
     placement rejects, each with its reason."""
@@ -231,11 +244,11 @@ def contradicted_edges(edges: Sequence[dict[str, Any]], centres: Sequence[np.nda
     motions = hypotheses.motions
     forest, agreeing = hypotheses.best()
     errors = hypotheses.deviations(forest.poses)
-    rejected: dict[int, str] = {}
+    rejected: dict[int, Rejection] = {}
     for pair in sorted(set(kept) - agreeing):
-        rejected[kept[pair]] = (f"contradicted: off the placement that {len(agreeing)} other "
-                                f"edges agree on by {errors[pair]:.2f} m (tolerance "
-                                f"{hypotheses.limit(forest, pair):.2f} m)")
+        rejected[kept[pair]] = Rejection(f"contradicted: off the placement that {len(agreeing)} "
+                                         f"other edges agree on by {errors[pair]:.2f} m "
+                                         f"(tolerance {hypotheses.limit(forest, pair):.2f} m)")
     tree = _Forest(len(centres), motions, _kruskal(len(centres), hypotheses.trusted(agreeing)))
     tree_pairs = {(min(c, p), max(c, p)) for c in range(len(centres))
                   for p in [tree.parent[c]] if p >= 0}
@@ -244,9 +257,10 @@ def contradicted_edges(edges: Sequence[dict[str, Any]], centres: Sequence[np.nda
         for child, parent in tree.path(*rival):
             bridge = (min(child, parent), max(child, parent))
             if bridge in unconfirmed and kept[bridge] not in rejected:
-                rejected[kept[bridge]] = (
+                rejected[kept[bridge]] = Rejection(
                     f"ambiguous: edge {rival[0]}-{rival[1]} contradicts it and no loop of "
-                    "agreeing edges confirms it, so nothing decides which of the two is wrong")
+                    "agreeing edges confirms it, so nothing decides which of the two is wrong",
+                    undecided=True)
     return rejected
 
 
@@ -272,6 +286,93 @@ def confirmed_guesses(edges: Sequence[dict[str, Any]], centres: Sequence[np.ndar
             confirmed[n] = (f"a guess, but it agrees with the placement that {len(agreeing)} "
                             f"kept edges agree on (off by {error:.2f} m): confirmed")
     return confirmed
+
+
+class LoopPlacement(NamedTuple):
+    """What `loop_placed_fragments` decides: open answers it keeps, and kept edges it opens
+    (both by index into the edges, with the reason)."""
+    kept: dict[int, str]
+    opened: dict[int, str]
+
+
+def loop_placed_fragments(edges: Sequence[dict[str, Any]], centres: Sequence[np.ndarray],
+                          tolerance: float = CYCLE_TOLERANCE) -> LoopPlacement:
+    """Open answers that place a fragment outside the consensus placement of the kept edges
+    (its largest component). Open: not kept, and either left `undecided` by the bridge rule
+    (the back-end had no doubt, but no loop confirmed it) or an ambiguous guess (`guess`
+    "ambiguous").
+
+    A fragment joins where an undecided answer and another open answer, to two placed
+    fragments, agree on where it lies: they close a loop through the placement, which the
+    undecided answer lacked, and no other such pair puts it elsewhere. Guesses alone do not
+    place a fragment: GeoTransformer's ambiguous answers on real scans are wrong alike (the
+    same shift along a row of cupboards, the same half-turn), so two of them agree as often
+    as they are wrong. Sliding guesses never vote: two answers that slide along one plane
+    agree wherever they slide to. A joining fragment's kept edges to fragments still outside
+    are opened (undecided): they held it in a component the consensus could not attach, and
+    would otherwise drag that component in on edges no loop confirms. Fragment by fragment,
+    lowest index first, until none joins."""
+    kept = {(e["source"], e["target"]): n for n, e in enumerate(edges) if e["kept"]}
+    if not kept:
+        return LoopPlacement({}, {})
+    forest, _ = _kept_hypotheses(edges, kept, centres, tolerance).best()
+    main = max(set(forest.root), key=lambda root: (forest.root.count(root), -root))
+    placed = {i: forest.poses[i] for i, root in enumerate(forest.root) if root == main}
+    undecided = {n for n, e in enumerate(edges) if not e["kept"] and e.get("undecided")}
+    answers = undecided | {n for n, e in enumerate(edges)
+                           if not e["kept"] and e.get("guess") == "ambiguous"}
+    decided = LoopPlacement({}, {})
+    grew = True
+    while grew:
+        grew = False
+        for node in sorted(set(range(len(centres))) - set(placed)):
+            votes = _placement_votes(edges, sorted(answers), node, placed)
+            loops = _Components(len(votes))
+            for a, b in combinations(range(len(votes)), 2):
+                if deviation(votes[a][2], votes[b][2], centres[node]) <= tolerance * np.sqrt(2):
+                    loops.join(a, b)
+            groups: dict[int, list[int]] = {}
+            for k in range(len(votes)):
+                groups.setdefault(loops.find(k), []).append(k)
+            standing = [group for group in groups.values()
+                        if len(group) >= 2 and any(votes[k][0] in undecided for k in group)]
+            if len(standing) != 1:
+                continue
+            group = standing[0]
+            best = max(group, key=lambda k: (votes[k][0] in undecided,
+                                             edges[votes[k][0]].get("overlap") or 0.0, -k))
+            placed[node] = votes[best][2]
+            through = ", ".join(str(votes[k][1]) for k in group)
+            for k in group:
+                answers.discard(votes[k][0])
+                decided.opened.pop(votes[k][0], None)
+                decided.kept[votes[k][0]] = (f"open, but {len(group)} answers through fragments "
+                                             f"{through} place fragment {node} alike: a loop "
+                                             "confirms it")
+            for pair, n in kept.items():
+                if node in pair and (pair[0] + pair[1] - node) not in placed:
+                    decided.opened[n] = (f"opened: fragment {node} joined the placement by a "
+                                         "loop, and no loop confirms this edge to a fragment "
+                                         "outside it")
+                    undecided.add(n)
+                    answers.add(n)
+            grew = True
+    return decided
+
+
+def _placement_votes(edges: Sequence[dict[str, Any]], answers: Sequence[int], node: int,
+                     placed: dict[int, np.ndarray]) -> list[tuple[int, int, np.ndarray]]:
+    """Per answer of `answers` between `node` and a `placed` fragment: the answer's index,
+    that fragment, and the pose (fragment -> world) it gives `node`."""
+    votes = []
+    for n in answers:
+        s, t = edges[n]["source"], edges[n]["target"]
+        other = s + t - node
+        if node not in (s, t) or other not in placed:
+            continue
+        motion = np.asarray(edges[n]["transformation"], dtype=float)      # s -> t
+        votes.append((n, other, placed[other] @ (motion if s == node else np.linalg.inv(motion))))
+    return votes
 
 
 def unconfirmed_fragments(n_nodes: int, edges: Sequence[dict[str, Any]]) -> dict[int, list[tuple[int, int]]]:

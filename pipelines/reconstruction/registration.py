@@ -35,7 +35,7 @@ from o3d_geotr.baselines import downsample_with_normals
 
 from .backends import GEOTRANSFORMER_CONFIDENCE, backend_settings, register_global_with_confidence
 from .config import ReconstructionConfig
-from .consistency import confirmed_guesses, contradicted_edges
+from .consistency import confirmed_guesses, contradicted_edges, loop_placed_fragments
 from .icp import ICP_RULES, multiscale_icp
 from .information import point_to_plane_terms, with_prior
 from .numerics import quantize_information, quantize_transform
@@ -88,11 +88,13 @@ def register_odometry_pair(paths: Sequence[Path], clouds: Sequence[o3d.geometry.
 
 class WeakEdgeVerdict(NamedTuple):
     """The weak-edge rule's verdict on one answer: kept as an edge or not, why, and whether
-    the answer is a guess (ambiguous or sliding: right or wrong, the rule cannot say; the
-    consensus may still confirm it, `consistency.confirmed_guesses`)."""
+    the answer is a guess, and which kind: "ambiguous" (the back-end saw a rival alignment)
+    or "sliding" (the overlap cannot pin one motion direction); right or wrong, the rule
+    cannot say, and the consensus may still confirm it (`consistency.confirmed_guesses`,
+    `consistency.loop_placed_fragments`); "" for no guess."""
     kept: bool
     reason: str
-    guess: bool = False
+    guess: str = ""
 
 
 def weak_edge_verdict(record: dict[str, Any], config: ReconstructionConfig) -> WeakEdgeVerdict:
@@ -109,12 +111,12 @@ def weak_edge_verdict(record: dict[str, Any], config: ReconstructionConfig) -> W
     if doubt is not None and doubt > rules.max_ambiguity:
         return WeakEdgeVerdict(False, f"ambiguous: another alignment puts {doubt:.2f} as much of "
                                       f"the source onto the target (ambiguity > max_ambiguity "
-                                      f"{rules.max_ambiguity})", guess=True)
+                                      f"{rules.max_ambiguity})", guess="ambiguous")
     if record["weakest_direction"] < rules.min_weakest_direction:
         return WeakEdgeVerdict(False, f"sliding: the overlap pins one motion direction at "
                                       f"{record['weakest_direction']:.6f} (< min_weakest_direction "
                                       f"{rules.min_weakest_direction}), as a plane alone does",
-                               guess=True)
+                               guess="sliding")
     return WeakEdgeVerdict(True, f"overlap {record['overlap']:.3f}")
 
 
@@ -269,8 +271,15 @@ def register_fragments(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Poin
         on_pair()
     if odometry_init is None:        # no odometry chain: the edges must agree with each other
         centres = [np.asarray(cloud.get_center()) for cloud in clouds]
-        for n, reason in contradicted_edges(edges, centres).items():
-            edges[n] = {**edges[n], "kept": False, "reason": reason, "contradicted": True}
+        for n, rejection in contradicted_edges(edges, centres).items():
+            edges[n] = {**edges[n], "kept": False, "reason": rejection.reason, "contradicted": True,
+                        "undecided": rejection.undecided}
+        grown = loop_placed_fragments(edges, centres)
+        for n, reason in grown.kept.items():
+            edges[n] = {**edges[n], "kept": True, "reason": reason, "contradicted": False,
+                        "undecided": False}
+        for n, reason in grown.opened.items():
+            edges[n] = {**edges[n], "kept": False, "reason": reason, "undecided": True}
         for n, reason in confirmed_guesses(edges, centres).items():
             edges[n] = {**edges[n], "kept": True, "reason": reason}
     nodes = largest_component(len(paths), edges)
