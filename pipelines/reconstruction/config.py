@@ -148,6 +148,10 @@ class RegistrationSettings(_Section):
     # smallest eigenvalue of the point-to-plane information per correspondence: fragments
     # that meet only on a plane can slide along it); 0: off
     min_weakest_direction: float = setting(0.0005, "non_negative", ("registration",), open3d=False)
+    # fragment folders: a fragment outside the consensus placement joins where an answer the
+    # bridge rule left undecided and another open answer agree on where it lies
+    # (consistency.loop_placed_fragments); false: such a fragment is named not placed
+    loop_placement: bool = setting(True, "bool", ("registration",), open3d=False)
     # FPFH + RANSAC budget (Open3D tutorial values)
     ransac_max_iteration: int = setting(100000, "positive_int", ("registration",), open3d=False)
     ransac_confidence: float = setting(0.999, "unit", ("registration",), open3d=False)

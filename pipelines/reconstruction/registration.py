@@ -35,7 +35,8 @@ from o3d_geotr.baselines import downsample_with_normals
 
 from .backends import GEOTRANSFORMER_CONFIDENCE, backend_settings, register_global_with_confidence
 from .config import ReconstructionConfig
-from .consistency import confirmed_guesses, contradicted_edges, loop_placed_fragments
+from .consistency import (LoopPlacement, confirmed_guesses, contradicted_edges,
+                          loop_placed_fragments)
 from .icp import ICP_RULES, multiscale_icp
 from .information import point_to_plane_terms, with_prior
 from .numerics import quantize_information, quantize_transform
@@ -274,7 +275,8 @@ def register_fragments(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Poin
         for n, rejection in contradicted_edges(edges, centres).items():
             edges[n] = {**edges[n], "kept": False, "reason": rejection.reason, "contradicted": True,
                         "undecided": rejection.undecided}
-        grown = loop_placed_fragments(edges, centres)
+        grown = (loop_placed_fragments(edges, centres) if config.registration.loop_placement
+                 else LoopPlacement({}, {}))
         for n, reason in grown.kept.items():
             edges[n] = {**edges[n], "kept": True, "reason": reason, "contradicted": False,
                         "undecided": False}
