@@ -37,6 +37,9 @@ run the same pipeline. Figures, with fragment errors measured at each fragment's
   same tolerance of the true relative pose, of all pairs of the set: how good the pairwise
   registrations are, whatever the global solve then makes of them;
 - not placed: report.json's `fragments_not_placed`;
+- named unconfirmed: report.json's `fragments_unconfirmed` (placed on edges no loop
+  cross-checks), of them those placed off the tolerance, and all placed off it: whether the
+  warning finds the wrong placements;
 - seconds: of the stages the back-end drives (registration, optimisation, refinement), and
   of the whole reconstruction (with the scene and its preview).
 
@@ -509,6 +512,9 @@ def evaluate_run(out: Path, report: dict, truth: TruthSet) -> dict[str, Any]:
             wrong.append({"source": s, "target": t, "cm": round(100 * metres, 1),
                           "degrees": round(degrees, 2),
                           "contradicted": right_edges_connect(candidates, truth, s, t)})
+    off = {f for f, (m, d) in zip(fragments, errors) if m > PLACED_METRES or d > PLACED_DEGREES}
+    named = {Path(entry["fragment"]).name for entry in registered["fragments_unconfirmed"]}
+    unconfirmed = {f for f in fragments if f"cloud_bin_{f}.ply" in named}
     answers = registered["edges"]
     right_answers = sum(is_right(np.asarray(e["transformation"]), truth, e["source"], e["target"])
                         for e in answers)
@@ -521,7 +527,8 @@ def evaluate_run(out: Path, report: dict, truth: TruthSet) -> dict[str, Any]:
                       for f, n in zip(fragments, graph.nodes)},
             "edges": len(graph.edges), "wrong_edges_kept": len(wrong), "wrong_edges": wrong,
             "contradicted_wrong_edges_kept": sum(w["contradicted"] for w in wrong),
-            "not_placed": len(registered["fragments_not_placed"]),
+            "unconfirmed": len(unconfirmed), "unconfirmed_off": len(unconfirmed & off),
+            "off": len(off), "not_placed": len(registered["fragments_not_placed"]),
             "fragments_not_placed": registered["fragments_not_placed"]}
 
 
@@ -555,8 +562,8 @@ def markdown(results: dict[str, dict]) -> str:
     lines = ["| set | fragments | pairs >30 / 10-30 / <10 % | back-end | placed within "
              f"{100 * PLACED_METRES:.0f} cm, {PLACED_DEGREES:.0f} deg | ATE (m) | wrong edges "
              "kept / of them contradicted / edges | right pair answers | not placed | seconds "
-             "(registration / all) |",
-             "|" + "---|" * 10]
+             "(registration / all) | named unconfirmed (of them off; placed off) |",
+             "|" + "---|" * 11]
     for name, entry in results.items():
         bands = " / ".join(map(str, entry["about"]["pairs_by_band"]))
         for backend, row in entry["rows"].items():
@@ -564,13 +571,14 @@ def markdown(results: dict[str, dict]) -> str:
             if "unavailable" in row or "failed" in row:
                 reason = (f"unavailable: {row['unavailable']}" if "unavailable" in row
                           else f"failed: {row['failed'].split(';')[0]}")
-                lines.append(f"{head} {reason} |" + " |" * 5)
+                lines.append(f"{head} {reason} |" + " |" * 6)
                 continue
             lines.append(f"{head} {row['within_tolerance']} of {row['fragments']} | "
                          f"{row['ate_rmse']:.3f} | {row['wrong_edges_kept']} / "
                          f"{row['contradicted_wrong_edges_kept']} / {row['edges']} | "
                          f"{row['right_answers']} of {row['pairs']} | {row['not_placed']} | "
-                         f"{row['registration_seconds']:.1f} / {row['seconds']:.1f} |")
+                         f"{row['registration_seconds']:.1f} / {row['seconds']:.1f} | "
+                         f"{row['unconfirmed']} ({row['unconfirmed_off']}; {row['off']}) |")
     return "\n".join(lines)
 
 

@@ -171,7 +171,9 @@ def test_multiway_unordered_places_the_real_set_with_the_truth(tmp_path):
     for row in rows:
         within, wrong, right, seconds = (row[4].split(" of "), row[6].split(" / "),
                                          row[7].split(" of "), row[9].split(" / "))
-        numbers(within + [row[5]] + wrong + right + [row[8]] + seconds)
+        named = re.fullmatch(r"(\d+) \((\d+); (\d+)\)", row[10])
+        assert named, row[10]
+        numbers(within + [row[5]] + wrong + right + [row[8]] + seconds + list(named.groups()))
     result = json.loads((tmp_path / "results.json").read_text())
     assert "oracle" in result["truth"]
     for name in ("real redkitchen", "real redkitchen, moved"):

@@ -135,12 +135,14 @@ def test_batched_deviations_equal_the_one_at_a_time_ones():
 def test_fragments_on_edges_no_loop_confirms_are_named():
     """A triangle 0-1-2 with fragment 3 on 2-3 alone and 4 on a chain 3-4: 3 and 4 rest on
     bridges only (3 on two of them), the triangle's fragments do not; a rejected edge does
-    not count, and a fragment without kept edges is no concern here."""
+    not count, nor does a kept guess, and a fragment without kept edges is no concern here."""
     edges = [{"source": s, "target": t, "kept": True} for s, t in ((0, 1), (1, 2), (0, 2), (2, 3), (3, 4))]
     edges.append({"source": 1, "target": 4, "kept": False})
     assert unconfirmed_fragments(6, edges) == {3: [(2, 3), (3, 4)], 4: [(3, 4)]}
     edges[-1]["kept"] = True                       # 1-4 closes the loop 1-2-3-4
     assert unconfirmed_fragments(6, edges) == {}
+    edges[-1]["guess"] = "ambiguous"               # a kept guess: no cross-check
+    assert unconfirmed_fragments(6, edges) == {3: [(2, 3), (3, 4)], 4: [(3, 4)]}
 
 
 def test_guesses_that_agree_with_the_placement_are_confirmed():

@@ -92,7 +92,7 @@ def reconstruct_command(input: Path | None, out: Path, config_path: Path | None,
         click.echo(f"not placed: {entry['fragment']}: {entry['reason']}")
     for entry in registration.get("fragments_unconfirmed", []):
         click.echo(f"unconfirmed: {entry['fragment']}: placed by edge(s) {', '.join(entry['edges'])} "
-                   "alone, which no loop of kept edges cross-checks")
+                   "alone, which no loop of kept edges but guesses cross-checks")
     if not_placed and len(registration["fragments_in_graph"]) == 1:
         click.echo("no pair of fragments was registered, so the scene is the first fragment "
                    "alone: lower min_overlap_ratio, try another back-end or check the input")

@@ -376,10 +376,13 @@ def _placement_votes(edges: Sequence[dict[str, Any]], answers: Sequence[int], no
 
 
 def unconfirmed_fragments(n_nodes: int, edges: Sequence[dict[str, Any]]) -> dict[int, list[tuple[int, int]]]:
-    """The fragments whose every kept edge is a bridge of the kept edges (no loop of kept
-    edges runs through them), each with those edges: their placement rests on single
-    registrations that nothing cross-checks, so a wrong one there cannot be told."""
-    kept = {(e["source"], e["target"]) for e in edges if e["kept"]}
+    """The fragments whose every kept edge is a bridge of the kept edges other than guesses
+    (no loop of such edges runs through them), each with those edges: their placement rests
+    on single registrations that nothing but a guess cross-checks, so a wrong one there
+    cannot be told. A guess kept because it agrees with the placement does not confirm it: on
+    real scans GeoTransformer's ambiguous answers agree with a wrong placement as readily
+    (`loop_placed_fragments`)."""
+    kept = {(e["source"], e["target"]) for e in edges if e["kept"] and not e.get("guess")}
     loose = bridges(n_nodes, kept, sorted(kept))
     found = {}
     for node in range(n_nodes):
