@@ -16,7 +16,7 @@ random order (so file order says nothing about overlap):
   translation, as the synthetic ones (3DMatch's own frames differ by at most 22 degrees
   here; scans from several visits or a survey do not);
 - "real redkitchen halves": each of the six cut in two across its widest direction, the
-  twelve pieces (about 1.5 m across; a piece of one fragment meets the other piece only
+  twelve pieces (2.0-2.8 m by 1.4-2.4 m; a piece of one fragment meets the other piece only
   along the cut, and the pieces of the other fragments) each moved into a random frame:
   smaller real fragments with lower overlaps, where the back-ends differ; and "halves,
   shared band": the same cut with each piece keeping 60 % of its fragment, so the two
