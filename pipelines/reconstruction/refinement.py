@@ -14,8 +14,8 @@ Fragment folders end with a pass from the placement (`refine_from_placement`, on
 every edge and every pair that overlaps under the refined placement, registered by the same
 ICP from that placement (by then not a compromise of pairwise answers), then optimised.
 Wherever two back-ends place the same fragments within ICP's reach of each other, they end at
-the same poses: the last millimetres do not depend on which pairs the back-end answered, or
-how closely.
+nearly the same poses (ICP's fixed points lie tenths of a millimetre apart): the last
+millimetres do not depend on which pairs the back-end answered, or how closely.
 """
 from __future__ import annotations
 
