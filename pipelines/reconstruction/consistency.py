@@ -143,14 +143,18 @@ def _triangle_support(motions: dict[tuple[int, int], np.ndarray], centres: Seque
         linked.setdefault(s, set()).add(t)
         linked.setdefault(t, set()).add(s)
     support = dict.fromkeys(motions, 0)
-    for i, j in motions:
-        for k in linked[i] & linked[j]:
-            if k <= j:
-                continue                       # each triangle i < j < k once
-            composed = motions[(j, k)] @ motions[(i, j)]
-            if deviation(composed, motions[(i, k)], centres[i]) <= tolerance * np.sqrt(2):
-                for pair in ((i, j), (j, k), (i, k)):
-                    support[pair] += 1
+    triangles = [(i, j, k) for i, j in motions for k in sorted(linked[i] & linked[j])
+                 if k > j]                     # each triangle i < j < k once
+    if not triangles:
+        return support
+    composed = np.array([motions[(j, k)] @ motions[(i, j)] for i, j, k in triangles])
+    closing = np.array([motions[(i, k)] for i, _, k in triangles])
+    at = np.array([centres[i] for i, _, _ in triangles], dtype=float)
+    agree = deviations(composed, closing, at) <= tolerance * np.sqrt(2)
+    for (i, j, k), agrees in zip(triangles, agree):
+        if agrees:
+            for pair in ((i, j), (j, k), (i, k)):
+                support[pair] += 1
     return support
 
 
