@@ -358,21 +358,19 @@ def make_real_sets(work: Path, real: Path, seed: int, draws: int = 1) -> list[Pa
     about = {"pairs_by_band": band_counts(REAL_FRAGMENTS, overlaps),
              "chain": [f"{i}-{j}" for i, j in tree], "gt_checks": checks,
              "chain_disagreement": disagreement}
-    halves = [(f"{REAL_SCENE}/cloud_bin_{i}{side}", poses[i], piece)
-              for i in REAL_FRAGMENTS for side, piece in zip("ab", fragment_halves(points[i]))]
-    halves_shared = [(f"{REAL_SCENE}/cloud_bin_{i}{side}", poses[i], piece)
-                     for i in REAL_FRAGMENTS
-                     for side, piece in zip("ab", fragment_halves(points[i], HALVES_SHARED))]
     whole = [(f"{REAL_SCENE}/cloud_bin_{i}", poses[i], points[i]) for i in REAL_FRAGMENTS]
+
+    def halves(share: float) -> list[tuple[str, np.ndarray, np.ndarray]]:
+        return [(f"{REAL_SCENE}/cloud_bin_{i}{side}", poses[i], piece) for i in REAL_FRAGMENTS
+                for side, piece in zip("ab", fragment_halves(points[i], share))]
+
+    kinds = [(", moved", "_moved", whole), (" halves", "_halves", halves(0.5)),
+             (" halves, shared band", "_halves_shared", halves(HALVES_SHARED))]
     sets = [("real redkitchen", "real_redkitchen", whole, False)]
     for draw in range(1, draws + 1):
         name_end, folder_end = ("", "") if draw == 1 else (f" (draw {draw})", f"_draw{draw}")
-        sets += [(f"real redkitchen, moved{name_end}", f"real_redkitchen_moved{folder_end}", whole,
-                  True),
-                 (f"real redkitchen halves{name_end}", f"real_redkitchen_halves{folder_end}",
-                  halves, True),
-                 (f"real redkitchen halves, shared band{name_end}",
-                  f"real_redkitchen_halves_shared{folder_end}", halves_shared, True)]
+        sets += [(f"real redkitchen{kind}{name_end}", f"real_redkitchen{folder_kind}{folder_end}",
+                  pieces, True) for kind, folder_kind, pieces in kinds]
     folders = []
     for name, folder_name, pieces, move in sets:
         folder = work / "sets" / folder_name
