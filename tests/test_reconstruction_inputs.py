@@ -323,7 +323,7 @@ def test_stage_resume_keys_depend_on_the_same_settings():
     assert set(STAGE_SETTINGS["registration"]) == {
         "voxel_size", "global_registration", "geotransformer_weights",
         "geotransformer_orientations", "min_overlap_ratio", "max_ambiguity", "min_weakest_direction",
-        "loop_placement",
+        "loop_placement", "second_opinion",
         "ransac_max_iteration", "ransac_confidence", "seed", "icp_method"}
     assert STAGE_SETTINGS["preview"] == ()
 

@@ -19,6 +19,8 @@ from pipelines.json_files import read_json_object
 
 #: kiss-matcher is an optional extra (`pip install kiss-matcher`), checked before a run starts.
 BACKENDS = ("geotransformer", "fpfh-ransac", "fgr", "kiss-matcher")
+#: who cross-checks a fragment folder's ambiguous answers (`second_opinion`)
+SECOND_OPINIONS = ("none", "fpfh-ransac", "fgr", "kiss-matcher")
 # Open3D's own names for its global registration methods.
 BACKEND_ALIASES = {"ransac": "fpfh-ransac"}
 ICP_METHODS = ("color", "point_to_plane", "point_to_point")
@@ -152,6 +154,9 @@ class RegistrationSettings(_Section):
     # bridge rule left undecided and another open answer agree on where it lies
     # (consistency.loop_placed_fragments); false: such a fragment is named not placed
     loop_placement: bool = setting(True, "bool", ("registration",), open3d=False)
+    # fragment folders: another back-end asked too where the back-end's answer is ambiguous;
+    # where the two agree, the answer is an edge (registration.second_opinion_verdict)
+    second_opinion: str = setting("none", SECOND_OPINIONS, ("registration",), open3d=False)
     # FPFH + RANSAC budget (Open3D tutorial values)
     ransac_max_iteration: int = setting(100000, "positive_int", ("registration",), open3d=False)
     ransac_confidence: float = setting(0.999, "unit", ("registration",), open3d=False)

@@ -234,6 +234,7 @@ def register(run: _Run) -> dict[str, Any]:
                        "inlier_rmse": e.get("inlier_rmse"),
                        "weakest_direction": e.get("weakest_direction"),
                        **{name: e.get(name) for name in GEOTRANSFORMER_CONFIDENCE if name in e},
+                       **({"second_opinion": e["second_opinion"]} if "second_opinion" in e else {}),
                        "seconds": e.get("seconds")}
                       for e in edges]}
 
@@ -445,6 +446,8 @@ def reconstruct(input: str | Path, out: str | Path,
         depth_max_auto = settings.input.depth_max == "auto"
         settings = settings.replace(depth_max=source.depth_max)
     check_backend(settings.registration.global_registration, settings)
+    if settings.registration.second_opinion != "none":
+        check_backend(settings.registration.second_opinion, settings)
     run = _Run(source, out, settings, progress)
     stale = remove_stale_temporaries(out) if out.is_dir() else 0
     run.state.claim()

@@ -15,7 +15,9 @@ ends), and such an answer passes the overlap rule as easily as a right one while
 luck chose it. It is not evidence against other edges either: where it contradicts an edge
 that nothing else confirms, the guess is the likelier of the two to be wrong. In a fragment
 folder such a guess is kept after all where it agrees with the placement the kept edges agree
-on (`consistency.confirmed_guesses`): the placement has told which of the two it was. So is
+on (`consistency.confirmed_guesses`): the placement has told which of the two it was, or where
+another back-end, asked too (`second_opinion`), gives the same answer
+(`second_opinion_verdict`). So is
 an answer whose aligned overlap pins some motion direction less than `min_weakest_direction`
 (`pair_verdict`'s weakest direction): fragments that meet only on a floor or a wall match
 anywhere along it, and the back-end's answer there is a guess along that direction.
@@ -35,15 +37,20 @@ from o3d_geotr.baselines import downsample_with_normals
 
 from .backends import GEOTRANSFORMER_CONFIDENCE, backend_settings, register_global_with_confidence
 from .config import ReconstructionConfig
-from .consistency import (LoopPlacement, confirmed_guesses, contradicted_edges,
-                          loop_placed_fragments)
+from .consistency import (CYCLE_TOLERANCE, LoopPlacement, confirmed_guesses,
+                          contradicted_edges, loop_placed_fragments)
 from .icp import ICP_RULES, multiscale_icp
 from .information import point_to_plane_terms, with_prior
+from .motions import deviation
 from .numerics import quantize_information, quantize_transform
 from .pair_cache import PairCache
 
 reg = o3d.pipelines.registration
 ODOMETRY_ICP_ITERATIONS = 50
+# How far a second opinion may lie from the answer it confirms (metres at the source's
+# centroid, plus the angle at 1 m): two answers before ICP, each a few centimetres off, as two
+# edges agree in the consensus (`consistency.CYCLE_TOLERANCE` over a two-edge path).
+SECOND_OPINION_TOLERANCE = CYCLE_TOLERANCE * np.sqrt(2)
 
 
 def verification_clouds(clouds: Sequence[o3d.geometry.PointCloud],
@@ -121,14 +128,11 @@ def weak_edge_verdict(record: dict[str, Any], config: ReconstructionConfig) -> W
     return WeakEdgeVerdict(True, f"overlap {record['overlap']:.3f}")
 
 
-def register_loop_closure_pair(paths: Sequence[Path],
-                               clouds: Sequence[o3d.geometry.PointCloud],
-                               verification: Sequence[o3d.geometry.PointCloud], s: int, t: int,
-                               config: ReconstructionConfig, cache: PairCache) -> dict[str, Any]:
-    """Back-end registration of fragments s and t, judged by the weak-edge rule on the
-    `verification` clouds (`verification_clouds` at `voxel_size`). Only the back-end's
-    answer is cached: the information and overlap follow from it."""
-    backend = config.registration.global_registration
+def backend_answer(paths: Sequence[Path], clouds: Sequence[o3d.geometry.PointCloud], s: int,
+                   t: int, backend: str, config: ReconstructionConfig,
+                   cache: PairCache) -> dict[str, Any]:
+    """`backend`'s answer for fragments s -> t (transformation, fitness, seconds and its own
+    confidence), from the pair cache where it was asked before."""
     key = cache.key(f"global-{backend}", paths[s], paths[t], backend_settings(backend, config))
     record = cache.get(key)
     if record is None:
@@ -137,6 +141,18 @@ def register_loop_closure_pair(paths: Sequence[Path],
         record = cache.put(key, quantize_transform(result.transformation),
                            fitness=float(result.fitness),
                            seconds=round(time.perf_counter() - start, 3), **confidence)
+    return record
+
+
+def register_loop_closure_pair(paths: Sequence[Path],
+                               clouds: Sequence[o3d.geometry.PointCloud],
+                               verification: Sequence[o3d.geometry.PointCloud], s: int, t: int,
+                               config: ReconstructionConfig, cache: PairCache) -> dict[str, Any]:
+    """Back-end registration of fragments s and t, judged by the weak-edge rule on the
+    `verification` clouds (`verification_clouds` at `voxel_size`). Only the back-end's
+    answer is cached: the information and overlap follow from it."""
+    record = backend_answer(paths, clouds, s, t, config.registration.global_registration,
+                            config, cache)
     information, overlap, verdict = pair_verdict(verification[s], verification[t],
                                                  record["transformation"],
                                                  config.registration.voxel_size)
@@ -147,6 +163,23 @@ def register_loop_closure_pair(paths: Sequence[Path],
     rule = weak_edge_verdict(record, config)
     kind = "loop_closure" if t > s + 1 else "consecutive"
     return {**record, "source": s, "target": t, "kind": kind, **rule._asdict()}
+
+
+def second_opinion_verdict(edge: dict[str, Any], answer: np.ndarray, backend: str,
+                           centre: np.ndarray) -> dict[str, Any]:
+    """`edge`, an ambiguous guess, once `backend` (another method) has answered the same pair
+    with `answer`: an edge after all where the two agree within `SECOND_OPINION_TOLERANCE` at
+    the source's centroid `centre`, else still a guess; either way with the second opinion
+    (`second_opinion`: the back-end and how far apart the answers are). Methods that match on
+    different features are rarely wrong alike, where one method's rival alignments often are."""
+    off = deviation(np.asarray(edge["transformation"], dtype=float), answer, centre)
+    opinion = {"backend": backend, "deviation": round(off, 4)}
+    if off <= SECOND_OPINION_TOLERANCE:
+        return {**edge, "kept": True, "guess": "", "second_opinion": opinion,
+                "reason": f"{edge['reason']}; but {backend}'s own answer agrees (off by "
+                          f"{off:.2f} m): a second opinion confirms it"}
+    return {**edge, "second_opinion": opinion,
+            "reason": f"{edge['reason']}; {backend}'s own answer differs by {off:.2f} m"}
 
 
 def not_placed_reasons(n_nodes: int, nodes: Sequence[int], edges: Sequence[dict[str, Any]]
@@ -261,6 +294,9 @@ def register_fragments(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Poin
     sequence that makes one fragment has nothing to register and ends the same way.
     """
     verification = verification_clouds(clouds, config.registration.voxel_size)
+    second_opinion = config.registration.second_opinion
+    if second_opinion == config.registration.global_registration:
+        second_opinion = "none"                  # it would only repeat its answer
     edges = []
     for s, t in candidate_pairs(len(paths)):
         if odometry_init is not None and t == s + 1:
@@ -269,6 +305,11 @@ def register_fragments(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Poin
         else:
             edges.append(register_loop_closure_pair(paths, clouds, verification, s, t,
                                                      config, cache))
+            if (odometry_init is None and second_opinion != "none"
+                    and edges[-1]["guess"] == "ambiguous"):
+                answer = backend_answer(paths, clouds, s, t, second_opinion, config, cache)
+                edges[-1] = second_opinion_verdict(edges[-1], answer["transformation"],
+                                                   second_opinion, clouds[s].get_center())
         on_pair()
     if odometry_init is None:        # no odometry chain: the edges must agree with each other
         centres = [np.asarray(cloud.get_center()) for cloud in clouds]

@@ -1,0 +1,49 @@
+"""Second opinions on ambiguous answers (fragment folders): another back-end's answer for the
+same pair makes an ambiguous answer an edge where the two agree, and nothing where they do
+not."""
+import numpy as np
+import open3d as o3d
+import pytest
+
+from conftest import require_shared
+from pipelines.reconstruction.config import load_config
+from pipelines.reconstruction.registration import (SECOND_OPINION_TOLERANCE,
+                                                   second_opinion_verdict)
+
+PAIR = "pointdsc_demo_redkitchen_0moved-1"     # real 3DMatch pair that KISS-Matcher registers
+
+
+def _guess(transformation: np.ndarray) -> dict:
+    return {"source": 0, "target": 1, "transformation": transformation, "kept": False,
+            "guess": "ambiguous", "reason": "ambiguous: another alignment puts 0.90 as much of "
+                                            "the source onto the target"}
+
+
+def test_kiss_matchers_answer_confirms_the_right_alignment_and_not_a_shifted_one():
+    pytest.importorskip("kiss_matcher")
+    from o3d_geotr.baselines import registration_kiss_matcher
+    folder = require_shared("data", "real_validation", PAIR)
+    source, target = (o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.load(folder / name)))
+                      for name in ("source.npy", "target.npy"))
+    truth = np.loadtxt(folder / "gt.txt")
+    answer = np.asarray(registration_kiss_matcher(source, target, voxel_size=0.05).transformation)
+    centre = source.get_center()
+    right = second_opinion_verdict(_guess(truth), answer, "kiss-matcher", centre)
+    assert right["kept"] and right["guess"] == ""
+    assert right["second_opinion"]["backend"] == "kiss-matcher"
+    assert right["second_opinion"]["deviation"] <= SECOND_OPINION_TOLERANCE
+    assert right["reason"].endswith("a second opinion confirms it")
+    shifted = truth.copy()
+    shifted[:3, 3] += [0.8, 0.0, 0.0]                 # one cupboard along the counter
+    wrong = second_opinion_verdict(_guess(shifted), answer, "kiss-matcher", centre)
+    assert not wrong["kept"] and wrong["guess"] == "ambiguous"
+    assert wrong["second_opinion"]["deviation"] > 0.7
+    assert "kiss-matcher's own answer differs by" in wrong["reason"]
+
+
+def test_second_opinion_names_a_back_end_or_none():
+    config = load_config(None, {})
+    assert config.registration.second_opinion == "none"
+    assert load_config(None, {"second_opinion": "kiss-matcher"}).registration.second_opinion == "kiss-matcher"
+    with pytest.raises(ValueError, match="second_opinion 'kiss' is not one of"):
+        config.replace(second_opinion="kiss")
