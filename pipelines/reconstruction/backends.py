@@ -60,8 +60,9 @@ def check_backend(backend: str, config: ReconstructionConfig) -> None:
         try:
             import kiss_matcher  # noqa: F401
         except ImportError:
-            raise ValueError("kiss-matcher (as --backend or second_opinion) needs the KISS-Matcher package: pip install "
-                             "kiss-matcher (or pip install 'o3d_geotr[kiss]')") from None
+            raise ValueError("kiss-matcher (as --backend or second_opinion) needs the KISS-Matcher "
+                             "package: pip install kiss-matcher (or pip install "
+                             "'o3d_geotr[kiss]')") from None
     if backend == "geotransformer":
         try:
             geotransformer_model(config.registration.geotransformer_weights)
