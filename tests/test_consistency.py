@@ -6,7 +6,8 @@ import warnings
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from pipelines.reconstruction.consistency import (CYCLE_TOLERANCE, confirmed_guesses,
+from pipelines.reconstruction.consistency import (CYCLE_TOLERANCE, GUESS_CONFIRMATION,
+                                                  confirmed_guesses,
                                                   contradicted_edges, edges_off_placement,
                                                   loop_placed_fragments, unconfirmed_fragments)
 from pipelines.reconstruction.motions import deviation, deviations
@@ -159,6 +160,19 @@ def test_guesses_that_agree_with_the_placement_are_confirmed():
     assert list(confirmed) == [4]
     assert confirmed[4].startswith("a guess, but it agrees with the placement that 5 kept edges")
     assert confirmed_guesses([{**e, "guess": ""} for e in edges], _centres(6)) == {}
+
+
+def test_a_guess_is_confirmed_only_nearer_the_placement_than_any_rival():
+    """A guess 0.2 m off the placement of the kept chain agrees within the consensus's path
+    tolerance but is as near a rival (more than 0.25 m from it) as to the placement: not
+    confirmed; 0.05 m off, it is."""
+    every = {(e["source"], e["target"]): e for e in _edges(4)}
+    chain = [every[p] for p in ((0, 1), (1, 2), (2, 3))]
+    for metres, confirmed in ((0.2, {}), (0.05, [3])):
+        guess = {**_shifted(every[(0, 2)], metres), "kept": False, "guess": "ambiguous"}
+        assert metres < CYCLE_TOLERANCE * np.sqrt(2)
+        assert list(confirmed_guesses(chain + [guess], _centres(4))) == list(confirmed)
+    assert GUESS_CONFIRMATION == 0.125
 
 
 def _open(edge: dict, **flags) -> dict:

@@ -50,15 +50,15 @@ def test_second_opinion_names_a_back_end_or_none():
 
 
 def test_a_fragment_pair_joined_by_a_second_opinion(tmp_path):
-    """Real 3DMatch fragments 4 and 7 as a fragment folder: GeoTransformer's answer is
-    ambiguous (0.65 > max_ambiguity), so by default fragment 1 is not placed; with
+    """Real 3DMatch fragments 7 and 10 as a fragment folder: GeoTransformer's answer is
+    ambiguous (0.94 > max_ambiguity), so by default fragment 1 is not placed; with
     KISS-Matcher's agreeing answer the pair is an edge, and the placement is the truth's."""
     pytest.importorskip("kiss_matcher")
     from pipelines.reconstruction import reconstruct
-    folder = require_shared("data", "real_validation", "7-scenes-redkitchen_4-7")
+    folder = require_shared("data", "real_validation", "7-scenes-redkitchen_7-10")
     fragments = tmp_path / "fragments"
     fragments.mkdir()
-    for i, name in enumerate(("target.npy", "source.npy")):          # fragment 4, then 7
+    for i, name in enumerate(("target.npy", "source.npy")):          # fragment 7, then 10
         o3d.io.write_point_cloud(str(fragments / f"cloud_bin_{i}.ply"), o3d.geometry.PointCloud(
             o3d.utility.Vector3dVector(np.load(folder / name))))
     plain = reconstruct(fragments, tmp_path / "plain", {"render_preview": False})
@@ -69,7 +69,7 @@ def test_a_fragment_pair_joined_by_a_second_opinion(tmp_path):
     assert len(plain["stages"]["registration"]["fragments_not_placed"]) == 1
     assert edge["kept"] and edge["second_opinion"]["backend"] == "kiss-matcher"
     assert asked["stages"]["registration"]["fragments_not_placed"] == []
-    truth = np.linalg.inv(np.loadtxt(folder / "gt.txt"))          # fragment 4 -> fragment 7
+    truth = np.linalg.inv(np.loadtxt(folder / "gt.txt"))          # fragment 7 -> fragment 10
     estimate = np.asarray(edge["transformation"])
     error = estimate @ np.linalg.inv(truth)
     centre = np.append(np.load(folder / "target.npy").mean(axis=0), 1.0)

@@ -33,9 +33,10 @@ Huber & Hebert 2003):
    ambiguous guess) agree on where it lies: together they close the loop that neither had
    (`loop_placed_fragments`). Guesses alone never place a fragment: on real scans
    GeoTransformer's ambiguous answers are wrong alike.
-7. Once the kept edges have settled, a guess that agrees with their placement is right after
-   all (the placement picked its alignment) and is kept, adding a loop
-   (`confirmed_guesses`); one that disagrees stays out and contests nothing.
+7. Once the kept edges have settled, a guess that agrees with their placement, nearer it
+   than any rival alignment could lie (`GUESS_CONFIRMATION`), is right after all (the
+   placement picked its alignment) and is kept, adding a loop (`confirmed_guesses`); one
+   that disagrees stays out and contests nothing.
 
 The line-process optimisation that follows then works on edges that agree with each other;
 on RGB-D sequences the odometry chain plays this part and this module is not used.
@@ -47,6 +48,8 @@ from typing import Any, NamedTuple, Sequence
 
 import numpy as np
 
+from o3d_geotr.registration.lgr import LGRConfig
+
 from .motions import deviation, deviations
 
 # How far two motions of one edge may move the source's points (metres, at its centroid plus
@@ -57,6 +60,10 @@ HYPOTHESES = 200            # seeded random spanning forests, beside the ordered
 MAX_PATH_GROWTH = 2.0      # the path tolerance stops growing at 4 edges
 REFITS = 5                  # refits of the winning hypothesis on its agreeing edges
 SEED = 0
+# How near the placement must lie to a guess to confirm it (metres, as the tolerance): nearer
+# than to any rival alignment, and GeoTransformer's rivals lie more than its
+# `ambiguity_distance` from the answer.
+GUESS_CONFIRMATION = LGRConfig.ambiguity_distance / 2
 
 
 class Rejection(NamedTuple):
@@ -286,7 +293,7 @@ def confirmed_guesses(edges: Sequence[dict[str, Any]], centres: Sequence[np.ndar
             continue
         implied = np.linalg.inv(forest.poses[t]) @ forest.poses[s]
         error = deviation(np.asarray(edges[n]["transformation"], dtype=float), implied, centres[s])
-        if error <= hypotheses.limit(forest, (s, t)):
+        if error <= min(hypotheses.limit(forest, (s, t)), GUESS_CONFIRMATION):
             confirmed[n] = (f"a guess, but it agrees with the placement that {len(agreeing)} "
                             f"kept edges agree on (off by {error:.2f} m): confirmed")
     return confirmed

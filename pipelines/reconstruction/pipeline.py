@@ -61,7 +61,7 @@ PAIR_CACHE = "cache/pairs"
 PIPELINE_VERSION = "2"
 # Per stage, bumped when that stage's results change for the same settings, so that runs made
 # before resume from the stage before it.
-STAGE_VERSIONS = {"fragments": 6, "registration": 10, "optimization": 2, "refinement": 4,
+STAGE_VERSIONS = {"fragments": 6, "registration": 11, "optimization": 2, "refinement": 4,
                   "frames": 6}
 
 class _Run:

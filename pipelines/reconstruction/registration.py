@@ -49,7 +49,10 @@ reg = o3d.pipelines.registration
 ODOMETRY_ICP_ITERATIONS = 50
 # How far a second opinion may lie from the answer it confirms (metres at the source's
 # centroid, plus the angle at 1 m): two answers before ICP, each a few centimetres off, as two
-# edges agree in the consensus (`consistency.CYCLE_TOLERANCE` over a two-edge path).
+# edges agree in the consensus (`consistency.CYCLE_TOLERANCE` over a two-edge path). Right
+# answers of GeoTransformer and KISS-Matcher lie up to half a metre apart so measured, more
+# than half the distance to a rival (`consistency.GUESS_CONFIRMATION`), so an agreeing second
+# opinion can still favour a rival: the option is off by default (BENCHMARKS.md).
 SECOND_OPINION_TOLERANCE = CYCLE_TOLERANCE * np.sqrt(2)
 
 
