@@ -168,10 +168,10 @@ def test_a_guess_is_confirmed_only_nearer_the_placement_than_any_rival():
     confirmed; 0.05 m off, it is."""
     every = {(e["source"], e["target"]): e for e in _edges(4)}
     chain = [every[p] for p in ((0, 1), (1, 2), (2, 3))]
-    for metres, confirmed in ((0.2, {}), (0.05, [3])):
+    for metres, confirmed in ((0.2, []), (0.05, [3])):
         guess = {**_shifted(every[(0, 2)], metres), "kept": False, "guess": "ambiguous"}
         assert metres < CYCLE_TOLERANCE * np.sqrt(2)
-        assert list(confirmed_guesses(chain + [guess], _centres(4))) == list(confirmed)
+        assert list(confirmed_guesses(chain + [guess], _centres(4))) == confirmed
     assert GUESS_CONFIRMATION == 0.125
 
 

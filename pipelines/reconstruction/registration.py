@@ -297,6 +297,7 @@ def register_fragments(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Poin
     sequence that makes one fragment has nothing to register and ends the same way.
     """
     verification = verification_clouds(clouds, config.registration.voxel_size)
+    centres = [np.asarray(cloud.get_center()) for cloud in clouds]
     second_opinion = config.registration.second_opinion
     if second_opinion == config.registration.global_registration:
         second_opinion = "none"                  # it would only repeat its answer
@@ -312,10 +313,9 @@ def register_fragments(paths: Sequence[Path], clouds: Sequence[o3d.geometry.Poin
                     and edges[-1]["guess"] == "ambiguous"):
                 answer = backend_answer(paths, clouds, s, t, second_opinion, config, cache)
                 edges[-1] = second_opinion_verdict(edges[-1], answer["transformation"],
-                                                   second_opinion, clouds[s].get_center())
+                                                   second_opinion, centres[s])
         on_pair()
     if odometry_init is None:        # no odometry chain: the edges must agree with each other
-        centres = [np.asarray(cloud.get_center()) for cloud in clouds]
         for n, rejection in contradicted_edges(edges, centres).items():
             edges[n] = {**edges[n], "kept": False, "reason": rejection.reason, "contradicted": True,
                         "undecided": rejection.undecided}
